@@ -103,6 +103,10 @@ pub struct ServoBus<T: Transport> {
     /// (bus, id) → servo index + 1 (0: not ours).
     route: Box<[[u8; 128]; 9]>,
     got: Vec<bool>,
+    /// The last cycle's frames, per servo: what was sent, and the reply taken
+    /// (good or malformed), for logs.
+    sent: Vec<CanFdFrame>,
+    received: Vec<Option<CanFdFrame>>,
 }
 
 impl<T: Transport> ServoBus<T> {
@@ -127,6 +131,8 @@ impl<T: Transport> ServoBus<T> {
             frame: CanFdFrame::new(),
             route,
             got: vec![false; n],
+            sent: vec![CanFdFrame::new(); n],
+            received: vec![None; n],
         })
     }
 
@@ -135,6 +141,11 @@ impl<T: Transport> ServoBus<T> {
     }
     pub fn health(&self) -> &[ServoHealth] {
         &self.health
+    }
+    /// The last cycle's raw frames per servo: the one sent, and the reply taken
+    /// for it (`None`: no reply).
+    pub fn frames(&self) -> (&[CanFdFrame], &[Option<CanFdFrame>]) {
+        (&self.sent, &self.received)
     }
 
     /// Runs one cycle: `commands[i]` goes to servo i. Every command is checked
@@ -164,13 +175,15 @@ impl<T: Transport> ServoBus<T> {
             }
         }
         // interleave buses so every bus starts at once (transports queue per bus)
-        for (s, c) in self.servos.iter().zip(commands) {
+        for ((s, c), sent) in self.servos.iter().zip(commands).zip(&mut self.sent) {
             encode(s.address, c, &s.units, &self.position_format, &self.query, &mut self.frame);
+            sent.clone_from(&self.frame);
             if let Err(e) = self.transport.send(&self.frame) {
                 note(&mut report, e)?;
             }
         }
         self.got.iter_mut().for_each(|g| *g = false);
+        self.received.iter_mut().for_each(|r| *r = None);
         let mut outstanding = self.servos.len();
         while outstanding > 0 {
             let frame = match self.transport.receive(deadline) {
@@ -191,6 +204,7 @@ impl<T: Transport> ServoBus<T> {
                 continue;
             }
             let i = idx - 1;
+            self.received[i] = Some(frame.clone());
             match decode_reply(&frame, &self.servos[i].units, &self.query_resolutions) {
                 Ok((_, state)) if state_is_sane(&state) => {
                     self.got[i] = true;

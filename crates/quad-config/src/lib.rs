@@ -361,6 +361,8 @@ pub struct RobotConfig {
     pub poses: Poses,
     /// The URDF's text when this is the built-in copy.
     pub built_in_urdf: Option<&'static str>,
+    /// The configuration's own text, as read (logs store it, so that a log says what ran).
+    pub text: String,
 }
 
 impl RobotConfig {
@@ -369,6 +371,14 @@ impl RobotConfig {
         match self.built_in_urdf {
             Some(text) => parse_urdf(text, &self.urdf_path),
             None => read_urdf_file(&self.urdf_path),
+        }
+    }
+
+    /// The URDF's text (the built-in one for the built-in copy), as `read_urdf` parses it.
+    pub fn urdf_text(&self) -> Result<String, ConfigError> {
+        match self.built_in_urdf {
+            Some(text) => Ok(text.to_string()),
+            None => read_bounded(&self.urdf_path, "a URDF", MAX_URDF_BYTES),
         }
     }
 
@@ -544,6 +554,7 @@ impl RobotConfig {
             safety: raw.safety,
             poses: raw.poses,
             built_in_urdf: None,
+            text: text.to_string(),
         })
     }
 

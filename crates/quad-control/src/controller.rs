@@ -190,6 +190,8 @@ pub struct Controller {
     tau_cmd: [f64; SERVOS],
     static_margin: f64,
     margin_k: f64,
+    /// This cycle's planned ground force on each foot (world axes, N; NaN outside foot-space moves).
+    foot_force: [[f64; 3]; LEGS],
     /// The robot's centre of mass in the chassis frame (from the last body math).
     com: Vector3<f64>,
     // diagnostic channel
@@ -268,6 +270,7 @@ impl Controller {
             tau_cmd: [f64::NAN; SERVOS],
             static_margin: f64::NAN,
             margin_k: f64::NAN,
+            foot_force: [[f64::NAN; 3]; LEGS],
             com: Vector3::zeros(),
             diag_seq: 0,
             diag_waiting: None,
@@ -299,6 +302,7 @@ impl Controller {
         };
         self.last_time = Some(t);
         self.cycle += 1;
+        self.foot_force = [[f64::NAN; 3]; LEGS];
         self.bus_errors += input.bus_errors.iter().map(|&n| n as u64).sum::<u64>();
 
         // estimate (the feet bear the robot in every state: it rests on its folded legs)
@@ -378,6 +382,7 @@ impl Controller {
             margin_k: self.margin_k,
             q_cmd_rad: self.q_cmd,
             tau_ff_nm: self.tau_cmd,
+            foot_force_n: self.foot_force,
             limit_code: self.limit_code,
             limit_code_cycles: self.limit_code_cycles,
             // no gait plans a swing yet (the walking issue's)
@@ -902,6 +907,8 @@ impl Controller {
         self.com = out.centre_of_mass;
         self.static_margin = out.stability.static_margin.unwrap_or(f64::NAN);
         self.margin_k = out.stability.margin.unwrap_or(f64::NAN);
+        // leg-frame axes → world
+        self.foot_force = out.legs.map(|l| (rot * l.target.ground_force).into());
         let q: LegAngles = out.legs.map(|l| [l.joints.q.x, l.joints.q.y, l.joints.q.z]);
         let qd: LegAngles = out.legs.map(|l| [l.joints.qd.x, l.joints.qd.y, l.joints.qd.z]);
         let tau: LegAngles = out.legs.map(|l| [l.torque.x, l.torque.y, l.torque.z]);

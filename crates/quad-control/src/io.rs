@@ -425,6 +425,8 @@ pub struct CycleRecord {
     /// Commanded joint angles and feed-forward torques (NaN for servos not in position mode).
     pub q_cmd_rad: [f64; SERVOS],
     pub tau_ff_nm: [f64; SERVOS],
+    /// The planned ground force on each foot, world axes, N (NaN outside foot-space moves).
+    pub foot_force_n: [[f64; 3]; LEGS],
     /// Last limit code (96–104) each servo reported, and how many cycles reported one.
     pub limit_code: [i8; SERVOS],
     pub limit_code_cycles: u64,

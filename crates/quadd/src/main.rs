@@ -19,6 +19,7 @@ mod run_cmd;
 mod scenario;
 mod servos_cmd;
 mod sim_cmd;
+mod telemetry;
 
 #[derive(Parser)]
 #[command(name = "quadd", version, about = "QUAD V2 motor-control service")]
@@ -87,6 +88,22 @@ enum Command {
         /// Print only the final line.
         #[arg(long)]
         quiet: bool,
+        /// Record the run (MCAP: every cycle, raw CAN frames, events, the configuration and URDF).
+        #[arg(long)]
+        log: Option<PathBuf>,
+        #[command(flatten)]
+        log_opts: LogOpts,
+    },
+    /// Logs: `quadd log info FILE`, `quadd log export FILE --csv`.
+    Log {
+        #[command(subcommand)]
+        command: telemetry::LogCommand,
+    },
+    /// Re-run the controller on a log's inputs and compare every output bit for bit.
+    Replay {
+        file: PathBuf,
+        #[arg(long)]
+        json: bool,
     },
     /// The servos themselves: provisioning their configuration.
     Servos {
@@ -109,6 +126,33 @@ enum Command {
     },
 }
 
+/// How logs are written.
+#[derive(clap::Args, Clone, Copy)]
+struct LogOpts {
+    /// Rate of the log's view channels (joint states, transforms, plots), Hz; every cycle is logged regardless.
+    #[arg(long, default_value_t = 100.0, value_parser = positive_f64)]
+    log_view_hz: f64,
+    /// Start a new file after this many MB.
+    #[arg(long, value_parser = positive_f64)]
+    log_rotate_mb: Option<f64>,
+    /// Start a new file after this many seconds of log time.
+    #[arg(long, value_parser = positive_f64)]
+    log_rotate_s: Option<f64>,
+}
+
+impl LogOpts {
+    fn options(&self) -> quad_telemetry::log::LogOptions {
+        quad_telemetry::log::LogOptions { view_hz: self.log_view_hz, rotate_bytes: self.log_rotate_mb.map(|m| (m * 1e6) as u64), rotate_s: self.log_rotate_s, ..Default::default() }
+    }
+}
+
+fn positive_f64(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v < 1e9 => Ok(v),
+        _ => Err(format!("`{s}` is not a positive number below 1e9")),
+    }
+}
+
 /// Finds the configuration (`--config`, `QUAD_CONFIG`, `./config/quad_v2.toml`,
 /// `/etc/quad/quad_v2.toml`, then — where `allow_built_in` — the built-in copy)
 /// and says on stderr which one is used (stdout keeps only the result).
@@ -125,9 +169,11 @@ fn main() -> ExitCode {
         Command::Bus { config, json, command } => bus_cmd::run(config.as_deref(), json, command),
         Command::Servos { config, command } => servos_cmd::run(config.as_deref(), command),
         Command::Sim { config, command } => sim_cmd::run(config.as_deref(), command).map(|t| (t, true)),
-        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet } => {
+        Command::Log { command } => telemetry::run_log(command),
+        Command::Replay { file, json } => telemetry::run_replay(&file, json),
+        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet, log, log_opts } => {
             if lockstep {
-                run_cmd::run(run_cmd::RunOptions { config, scenario, lockstep, summary_json, quiet }).map(|t| (t, true))
+                run_cmd::run(run_cmd::RunOptions { config, scenario, lockstep, summary_json, quiet, log, log_options: log_opts.options() }).map(|t| (t, true))
             } else {
                 let link = match (socketcan, fdcanusb) {
                     (Some(i), _) => rt_run::Link::SocketCan(i),

@@ -28,6 +28,9 @@ pub struct RunOptions {
     pub lockstep: bool,
     pub summary_json: Option<PathBuf>,
     pub quiet: bool,
+    /// Record every cycle here (MCAP); the loop waits for the logger.
+    pub log: Option<PathBuf>,
+    pub log_options: quad_telemetry::log::LogOptions,
 }
 
 /// The simulated IMU's noise: white noise on rates, specific force and attitude.
@@ -327,6 +330,14 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
     let period_ns = (1e9 / cfg.control.loop_rate_hz).round() as u64;
     let mut ls = Lockstep::new(sim, net, limits, period_ns).map_err(|e| e.to_string())?;
     let stand_height = params.stand.height_m;
+    let (log_tx, mut logger) = match &opts.log {
+        Some(path) => {
+            let meta = crate::telemetry::log_meta(&cfg, &params, cfg.control.loop_rate_hz, if opts.lockstep { "lockstep simulation" } else { "simulation paced to the wall clock" })?;
+            let (tx, rx) = std::sync::mpsc::sync_channel::<quad_telemetry::CycleFrame>(256);
+            (Some(tx), Some(crate::telemetry::Logger::spawn(path.clone(), meta, opts.log_options, crate::telemetry::Feed::Blocking(rx))?))
+        }
+        None => (None, None),
+    };
     let mut ctrl = Controller::new(params, model.clone());
 
     if !opts.quiet {
@@ -429,6 +440,21 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
             input.imu = ImuInput { valid: true, attitude_wxyz: [q.w, q.i, q.j, q.k], rate_rad_s: s.rate_rad_s.into(), accel_mps2: s.accel_mps2.into() };
         }
         let out = ctrl.step(&input);
+        if let Some(tx) = &log_tx {
+            let mut f = quad_telemetry::CycleFrame::new(&input, &out);
+            let (sent, received) = ls.bus.frames();
+            f.tap(sent, received);
+            f.timing.period_ns = period_ns;
+            (f.timing.replies, f.timing.missing, f.timing.malformed, f.timing.late, f.timing.stray) =
+                (report.replies as u32, report.missing as u32, report.malformed as u32, report.late as u32, report.stray as u32);
+            // lockstep: wait for the logger, so the log holds every cycle
+            if tx.send(f).is_err() {
+                return Err(match logger.take().map(crate::telemetry::Logger::join) {
+                    Some(Err(e)) => format!("the log: {e}"),
+                    _ => "the logger stopped".into(),
+                });
+            }
+        }
         let rec = out.record;
         commands = out.commands;
         if first_motion_t.is_none() && commands.iter().any(|c| !matches!(c, ServoCommand::Stop | ServoCommand::Query)) {
@@ -454,6 +480,11 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         last_rec = Some(rec);
     }
     let (violated, first_violation) = ls.sim.limits_violated();
+    drop(log_tx);
+    let log_stats = match logger {
+        Some(l) => Some(l.join()?),
+        None => None,
+    };
     let rec = last_rec.ok_or("the scenario ran no cycle")?;
     let summary = json!({
         "scenario": scenario.file.display().to_string(),
@@ -470,6 +501,7 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         "limit_code_cycles": rec.limit_code_cycles,
         "bus_errors": rec.bus_errors,
         "loop": { "cycles": cycles, "overruns": overruns, "rate_hz": cfg.control.loop_rate_hz, "lockstep": opts.lockstep },
+        "log": log_stats.as_ref().map(|s| json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes })),
         "segments": segments.iter().map(Segment::to_json).collect::<Vec<_>>(),
     });
     if let Some(path) = &opts.summary_json {

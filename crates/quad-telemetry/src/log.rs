@@ -1,0 +1,708 @@
+//! MCAP logs: the writer (chunked, zstd, flushed on a timer, rotated by size or
+//! time, self-describing) and the reader (every CRC checked, damage reported
+//! with its byte offset and what was readable before it).
+//!
+//! Channels (topics):
+//! - `/quad/cycle` — every cycle frame, byte for byte (`quad.cycle-frame`,
+//!   layout version in the channel's metadata): the replayable record, with
+//!   every raw CAN frame sent and received.
+//! - `/joint_states`, `/joint_commands` — `foxglove.JointStates`, joints named as
+//!   the URDF's revolute joints (measured; commanded angle and feed-forward torque).
+//! - `/tf` — `foxglove.FrameTransforms`: world → chassis (the estimate: height
+//!   and attitude; the controller has no horizontal position), chassis → each
+//!   leg's estimated sole.
+//! - `/quad/telemetry` — JSON for plots: state, margins, torques, temperatures,
+//!   foot forces, loop timing.
+//! - `/events` — `foxglove.Log`: state changes, faults, refusals, warnings.
+//! - `/operator` — JSON, each new operator command.
+//!
+//! The view channels (all but `/quad/cycle` and `/events`) are decimated to
+//! `view_hz`; the cycle channel never is. The configuration and the URDF are
+//! attachments; metadata `quad` says the format and its version.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Read, Seek, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use foxglove::Encode;
+use foxglove::messages::{FrameTransform, FrameTransforms, JointState, JointStates, Log, Quaternion, Timestamp, Vector3};
+use quad_config::{LEGS, SERVOS};
+use serde_json::json;
+
+use crate::frame::{CycleFrame, FrameError, name_str, state_of, step_of};
+
+/// The log format's name and version (metadata `quad`); readers refuse others.
+pub const FORMAT: &str = "quad-log";
+pub const FORMAT_VERSION: &str = "1";
+pub const CYCLE_TOPIC: &str = "/quad/cycle";
+pub const CYCLE_ENCODING: &str = "quad.cycle-frame";
+/// The attachments' names.
+pub const CONFIG_ATTACHMENT: &str = "config/quad_v2.toml";
+pub const URDF_ATTACHMENT: &str = "config/robot.urdf";
+/// Largest record the reader accepts (a chunk is far smaller).
+const MAX_RECORD: u64 = 256 << 20;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LogError {
+    #[error("{file}: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+    #[error("{file}: MCAP: {source}")]
+    Mcap { file: PathBuf, source: mcap::McapError },
+    #[error("{file}: {what}")]
+    Format { file: PathBuf, what: String },
+}
+
+/// What a log says about its run (stored in it).
+#[derive(Debug, Clone)]
+pub struct LogMeta {
+    pub config_text: String,
+    pub urdf_text: String,
+    /// Servo order: leg-major, shoulder/upper/lower.
+    pub joint_names: [String; SERVOS],
+    pub rate_hz: f64,
+    /// "lockstep simulation", "real-time simulation", "socketcan", …
+    pub source: String,
+    /// The controller's parameters that do not come from the configuration
+    /// (period, whether an IMU is there), as replay must set them.
+    pub period_s: f64,
+    pub imu_available: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct LogOptions {
+    /// Rate of the view channels (the cycle channel is never decimated).
+    pub view_hz: f64,
+    /// Close the open chunk at least this often, so a killed logger loses at most this much.
+    pub flush_every_s: f64,
+    /// Start a new file after this many bytes / seconds of log time.
+    pub rotate_bytes: Option<u64>,
+    pub rotate_s: Option<f64>,
+}
+
+impl Default for LogOptions {
+    fn default() -> Self {
+        LogOptions { view_hz: 100.0, flush_every_s: 0.1, rotate_bytes: None, rotate_s: None }
+    }
+}
+
+/// Counts the bytes that reach the file.
+struct Counting<W> {
+    inner: W,
+    bytes: Arc<AtomicU64>,
+}
+impl<W: Write> Write for Counting<W> {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(b)?;
+        self.bytes.fetch_add(n as u64, Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+impl<W: Seek> Seek for Counting<W> {
+    fn seek(&mut self, p: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.inner.seek(p)
+    }
+}
+
+struct Channels {
+    cycle: u16,
+    joints: u16,
+    joint_cmds: u16,
+    tf: u16,
+    telemetry: u16,
+    events: u16,
+    operator: u16,
+}
+
+struct Open {
+    w: mcap::Writer<Counting<BufWriter<File>>>,
+    ch: Channels,
+    path: PathBuf,
+    first_ns: Option<u64>,
+    bytes: Arc<AtomicU64>,
+}
+
+/// Totals of a writer's run.
+#[derive(Debug, Clone, Default)]
+pub struct WriteStats {
+    pub files: Vec<PathBuf>,
+    pub cycles: u64,
+    /// Cycles missing between consecutive frames (a subscriber that fell behind).
+    pub missed: u64,
+    pub bytes: u64,
+}
+
+pub struct LogWriter {
+    open: Option<Open>,
+    base: PathBuf,
+    meta: LogMeta,
+    opts: LogOptions,
+    last_flush: Instant,
+    last_view_ns: Option<u64>,
+    view_every_ns: u64,
+    last: Option<CycleFrame>,
+    seq: u32,
+    stats: WriteStats,
+    buf: Vec<u8>,
+}
+
+fn ts(ns: u64) -> Timestamp {
+    Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
+}
+
+impl LogWriter {
+    pub fn create(path: &Path, meta: LogMeta, opts: LogOptions) -> Result<Self, LogError> {
+        let view_every_ns = if opts.view_hz.is_finite() && opts.view_hz > 0.0 { (1e9 / opts.view_hz) as u64 } else { u64::MAX };
+        let mut w = LogWriter {
+            open: None,
+            base: path.to_path_buf(),
+            meta,
+            opts,
+            last_flush: Instant::now(),
+            last_view_ns: None,
+            view_every_ns,
+            last: None,
+            seq: 0,
+            stats: WriteStats::default(),
+            buf: Vec::with_capacity(8192),
+        };
+        w.open_file(path.to_path_buf())?;
+        Ok(w)
+    }
+
+    fn mcap_err(&self, source: mcap::McapError) -> LogError {
+        LogError::Mcap { file: self.open.as_ref().map_or(self.base.clone(), |o| o.path.clone()), source }
+    }
+
+    fn open_file(&mut self, path: PathBuf) -> Result<(), LogError> {
+        let file = File::create(&path).map_err(|source| LogError::Io { file: path.clone(), source })?;
+        let me = |source| LogError::Mcap { file: path.clone(), source };
+        let opts = mcap::WriteOptions::new()
+            .profile("")
+            .library(concat!("quad-telemetry ", env!("CARGO_PKG_VERSION")))
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
+            .chunk_size(Some(1 << 20));
+        let bytes = Arc::new(AtomicU64::new(0));
+        let mut w = opts.create(Counting { inner: BufWriter::with_capacity(1 << 16, file), bytes: bytes.clone() }).map_err(me)?;
+        let mut md = BTreeMap::new();
+        md.insert("format".to_string(), FORMAT.to_string());
+        md.insert("format_version".to_string(), FORMAT_VERSION.to_string());
+        md.insert("cycle_frame_version".to_string(), crate::frame::VERSION.to_string());
+        md.insert("cycle_frame_bytes".to_string(), std::mem::size_of::<CycleFrame>().to_string());
+        md.insert("rate_hz".to_string(), self.meta.rate_hz.to_string());
+        md.insert("source".to_string(), self.meta.source.clone());
+        md.insert("clock".to_string(), "CLOCK_MONOTONIC (lockstep: simulated time from 0)".to_string());
+        md.insert("joint_names".to_string(), self.meta.joint_names.join(","));
+        // exactly (bits), so that replay builds the very same controller
+        md.insert("period_s_bits".to_string(), format!("{:016x}", self.meta.period_s.to_bits()));
+        md.insert("imu_available".to_string(), self.meta.imu_available.to_string());
+        w.write_metadata(&mcap::records::Metadata { name: "quad".into(), metadata: md }).map_err(me)?;
+        for (name, media, text) in [(CONFIG_ATTACHMENT, "application/toml", &self.meta.config_text), (URDF_ATTACHMENT, "application/xml", &self.meta.urdf_text)] {
+            w.attach(&mcap::Attachment { log_time: 0, create_time: 0, name: name.into(), media_type: media.into(), data: text.as_bytes().into() }).map_err(me)?;
+        }
+        let schema = |w: &mut mcap::Writer<_>, s: Option<foxglove::Schema>| -> Result<u16, mcap::McapError> {
+            match s {
+                Some(s) => w.add_schema(&s.name, &s.encoding, &s.data),
+                None => Ok(0),
+            }
+        };
+        let js = schema(&mut w, JointStates::get_schema()).map_err(me)?;
+        let tf = schema(&mut w, FrameTransforms::get_schema()).map_err(me)?;
+        let lg = schema(&mut w, Log::get_schema()).map_err(me)?;
+        let mut cm = BTreeMap::new();
+        cm.insert("layout_version".to_string(), crate::frame::VERSION.to_string());
+        cm.insert("bytes".to_string(), std::mem::size_of::<CycleFrame>().to_string());
+        let none = BTreeMap::new();
+        let pe = JointStates::get_message_encoding();
+        let ch = Channels {
+            cycle: w.add_channel(0, CYCLE_TOPIC, CYCLE_ENCODING, &cm).map_err(me)?,
+            joints: w.add_channel(js, "/joint_states", &pe, &none).map_err(me)?,
+            joint_cmds: w.add_channel(js, "/joint_commands", &pe, &none).map_err(me)?,
+            tf: w.add_channel(tf, "/tf", &pe, &none).map_err(me)?,
+            telemetry: w.add_channel(0, "/quad/telemetry", "json", &none).map_err(me)?,
+            events: w.add_channel(lg, "/events", &pe, &none).map_err(me)?,
+            operator: w.add_channel(0, "/operator", "json", &none).map_err(me)?,
+        };
+        self.stats.files.push(path.clone());
+        self.open = Some(Open { w, ch, path, first_ns: None, bytes });
+        self.last_view_ns = None;
+        Ok(())
+    }
+
+    fn write(&mut self, channel: impl Fn(&Channels) -> u16, t_ns: u64, data: &[u8]) -> Result<(), LogError> {
+        self.seq = self.seq.wrapping_add(1);
+        let o = self.open.as_mut().expect("a file is open while writing");
+        let header = mcap::records::MessageHeader { channel_id: channel(&o.ch), sequence: self.seq, log_time: t_ns, publish_time: t_ns };
+        let r = o.w.write_to_known_channel(&header, data);
+        r.map_err(|e| self.mcap_err(e))
+    }
+
+    fn encode<M: Encode>(&mut self, m: &M) -> Vec<u8> {
+        let mut b = std::mem::take(&mut self.buf);
+        b.clear();
+        // encoding into a Vec cannot run out of space
+        let _ = m.encode(&mut b);
+        b
+    }
+
+    /// An event (`foxglove.Log`): warnings the writer's owner sees.
+    pub fn event(&mut self, t_ns: u64, level: foxglove::messages::log::Level, text: &str) -> Result<(), LogError> {
+        let m = Log { timestamp: Some(ts(t_ns)), level: level as i32, message: text.into(), name: "quadd".into(), file: String::new(), line: 0 };
+        let b = self.encode(&m);
+        let r = self.write(|c| c.events, t_ns, &b);
+        self.buf = b;
+        r
+    }
+
+    /// Writes one cycle: the frame, the events it implies, the view channels when due.
+    pub fn cycle(&mut self, f: &CycleFrame) -> Result<(), LogError> {
+        let t = f.input.time_ns;
+        if let Some(o) = &self.open {
+            let by_size = self.opts.rotate_bytes.is_some_and(|b| o.w_bytes() >= b);
+            let by_time = self.opts.rotate_s.is_some_and(|s| o.first_ns.is_some_and(|t0| t.saturating_sub(t0) as f64 * 1e-9 >= s));
+            if by_size || by_time {
+                self.rotate()?;
+            }
+        }
+        if let Some(o) = self.open.as_mut() {
+            o.first_ns.get_or_insert(t);
+        }
+        if let Some(prev) = &self.last
+            && f.cycle > prev.cycle + 1
+        {
+            self.stats.missed += f.cycle - prev.cycle - 1;
+        }
+        self.write(|c| c.cycle, t, f.as_bytes())?;
+        self.stats.cycles += 1;
+        self.events_of(f)?;
+        if self.last_view_ns.is_none_or(|v| t.saturating_sub(v) >= self.view_every_ns) {
+            self.last_view_ns = Some(t);
+            self.view(f)?;
+        }
+        self.last = Some(*f);
+        if self.last_flush.elapsed().as_secs_f64() >= self.opts.flush_every_s {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Closes the open chunk and hands it to the kernel (a killed process loses nothing before this).
+    pub fn flush(&mut self) -> Result<(), LogError> {
+        self.last_flush = Instant::now();
+        if let Some(o) = self.open.as_mut() {
+            let r = o.w.flush();
+            return r.map_err(|e| self.mcap_err(e));
+        }
+        Ok(())
+    }
+
+    fn rotate(&mut self) -> Result<(), LogError> {
+        self.close()?;
+        let n = self.stats.files.len();
+        let stem = self.base.file_stem().map_or("log".into(), |s| s.to_string_lossy().to_string());
+        let ext = self.base.extension().map_or("mcap".into(), |s| s.to_string_lossy().to_string());
+        let next = self.base.with_file_name(format!("{stem}.{n}.{ext}"));
+        self.open_file(next)
+    }
+
+    fn close(&mut self) -> Result<(), LogError> {
+        if let Some(mut o) = self.open.take() {
+            o.w.finish().map_err(|source| LogError::Mcap { file: o.path.clone(), source })?;
+            let mut inner = o.w.into_inner();
+            inner.flush().map_err(|source| LogError::Io { file: o.path.clone(), source })?;
+            self.stats.bytes += o.bytes.load(Ordering::Relaxed);
+        }
+        Ok(())
+    }
+
+    /// Ends the file with its summary (statistics, indexes).
+    pub fn finish(mut self) -> Result<WriteStats, LogError> {
+        self.close()?;
+        Ok(std::mem::take(&mut self.stats))
+    }
+
+    fn events_of(&mut self, f: &CycleFrame) -> Result<(), LogError> {
+        use foxglove::messages::log::Level;
+        let r = &f.output.record;
+        let t = f.input.time_ns;
+        let prev = self.last.map(|p| p.output.record);
+        let state = state_of(r.state).map_or("?", |s| s.name());
+        if prev.is_none_or(|p| p.state != r.state) {
+            self.event(t, Level::Info, &format!("state {state}"))?;
+        }
+        if r.fault_kind != 0 && prev.is_none_or(|p| p.fault_kind != r.fault_kind || p.fault_servo != r.fault_servo) {
+            let text = format!(
+                "fault: {} (servo index {}, can id {}, code {}, count {}, values {:?}{})",
+                r.fault_kind().unwrap_or("?"),
+                r.fault_servo,
+                r.fault_can_id,
+                r.fault_code,
+                r.fault_count,
+                r.fault_values,
+                {
+                    let n = name_str(&r.name);
+                    if n.is_empty() { String::new() } else { format!(", {n}") }
+                }
+            );
+            self.event(t, Level::Error, &text)?;
+        }
+        if r.command_result != 0 && prev.is_none_or(|p| p.command_seq != r.command_seq || p.command_result != r.command_result) {
+            let text = match r.command_result {
+                1 => format!("command {} accepted", r.command_seq),
+                _ => format!(
+                    "command {} refused ({}, {} in state {})",
+                    r.command_seq,
+                    ["not in state", "not implemented", "out of bounds"].get(r.refusal_kind as usize).unwrap_or(&"?"),
+                    name_str(&r.name),
+                    state_of(r.refusal_state).map_or("?", |s| s.name())
+                ),
+            };
+            self.event(t, if r.command_result == 1 { Level::Info } else { Level::Warning }, &text)?;
+        }
+        let cmd = &f.input.command;
+        if self.last.is_none_or(|p| p.input.command.seq != cmd.seq) && cmd.seq != 0 {
+            let j = json!({ "seq": cmd.seq, "request": cmd.request, "gait": cmd.gait, "present": cmd.present, "values": cmd.values });
+            self.write(|c| c.operator, t, j.to_string().as_bytes())?;
+        }
+        Ok(())
+    }
+
+    fn view(&mut self, f: &CycleFrame) -> Result<(), LogError> {
+        let t = f.input.time_ns;
+        let r = &f.output.record;
+        let names = self.meta.joint_names.clone();
+        let measured = JointStates {
+            timestamp: Some(ts(t)),
+            joints: (0..SERVOS)
+                .map(|i| {
+                    let s = &f.input.servos[i];
+                    let known = s.has_state == 1;
+                    JointState {
+                        name: names[i].clone(),
+                        position: known.then_some(s.position_rad),
+                        velocity: known.then_some(s.velocity_rad_s),
+                        acceleration: None,
+                        effort: known.then_some(s.torque_nm),
+                    }
+                })
+                .collect(),
+        };
+        let b = self.encode(&measured);
+        self.write(|c| c.joints, t, &b)?;
+        self.buf = b;
+        let commanded = JointStates {
+            timestamp: Some(ts(t)),
+            joints: (0..SERVOS)
+                .map(|i| JointState {
+                    name: names[i].clone(),
+                    position: r.q_cmd_rad[i].is_finite().then_some(r.q_cmd_rad[i]),
+                    velocity: None,
+                    acceleration: None,
+                    effort: r.tau_ff_nm[i].is_finite().then_some(r.tau_ff_nm[i]),
+                })
+                .collect(),
+        };
+        let b = self.encode(&commanded);
+        self.write(|c| c.joint_cmds, t, &b)?;
+        self.buf = b;
+        // world → chassis from the estimate (Z-Y-X Euler), chassis → each sole
+        let [roll, pitch, yaw] = r.est_rpy_rad;
+        let q = quat_zyx(roll, pitch, yaw);
+        let h = if r.est_height_m.is_finite() { r.est_height_m } else { 0.0 };
+        let mut transforms =
+            vec![FrameTransform { timestamp: Some(ts(t)), parent_frame_id: "world".into(), child_frame_id: "chassis".into(), translation: Some(Vector3 { x: 0.0, y: 0.0, z: h }), rotation: Some(q) }];
+        for l in 0..LEGS {
+            let p = r.est_feet_m[l];
+            if p.iter().all(|v| v.is_finite()) {
+                transforms.push(FrameTransform {
+                    timestamp: Some(ts(t)),
+                    parent_frame_id: "chassis".into(),
+                    child_frame_id: format!("leg{}_sole_estimate", l + 1),
+                    translation: Some(Vector3 { x: p[0], y: p[1], z: p[2] }),
+                    rotation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+                });
+            }
+        }
+        let b = self.encode(&FrameTransforms { transforms });
+        self.write(|c| c.tf, t, &b)?;
+        self.buf = b;
+        let fin = |v: f64| if v.is_finite() { json!(v) } else { serde_json::Value::Null };
+        let tm = &f.timing;
+        let j = json!({
+            "cycle": f.cycle,
+            "state": state_of(r.state).map_or("?", |s| s.name()),
+            "step": step_of(r.step).name(),
+            "homed": r.homed == 1,
+            "static_margin_m": fin(r.static_margin_m),
+            "margin_k": fin(r.margin_k),
+            "height_m": fin(r.est_height_m),
+            "target_height_m": fin(r.target_height_m),
+            "rpy_rad": r.est_rpy_rad.map(fin),
+            "velocity_mps": r.est_velocity_mps.map(fin),
+            "battery_v": fin(r.est_battery_v),
+            "torque_nm": f.input.servos.map(|s| fin(s.torque_nm)),
+            "tau_ff_nm": r.tau_ff_nm.map(fin),
+            "temperature_c": f.input.servos.map(|s| fin(s.temperature_c)),
+            "fault_code": f.input.servos.map(|s| s.fault),
+            "foot_force_n": r.foot_force_n.map(|v| v.map(fin)),
+            "contacts": r.contacts,
+            "loop": { "period_ns": tm.period_ns, "wake_late_us": tm.wake_late_ns as f64 * 1e-3, "bus_us": tm.bus_ns as f64 * 1e-3, "compute_us": tm.compute_ns as f64 * 1e-3, "overruns": tm.overruns, "replies": tm.replies, "missing": tm.missing, "malformed": tm.malformed },
+            "bus_errors": r.bus_errors,
+        });
+        self.write(|c| c.telemetry, t, j.to_string().as_bytes())
+    }
+}
+
+impl Open {
+    fn w_bytes(&self) -> u64 {
+        self.bytes.load(Ordering::Relaxed)
+    }
+}
+
+impl Drop for LogWriter {
+    fn drop(&mut self) {
+        // a writer dropped without `finish` (an error path) still ends its file properly
+        let _ = self.close();
+    }
+}
+
+/// World ← chassis for Z-Y-X Euler angles.
+pub fn quat_zyx(roll: f64, pitch: f64, yaw: f64) -> Quaternion {
+    let (r, p, y) = (roll.is_finite().then_some(roll).unwrap_or(0.0) / 2.0, pitch.is_finite().then_some(pitch).unwrap_or(0.0) / 2.0, yaw.is_finite().then_some(yaw).unwrap_or(0.0) / 2.0);
+    let (sr, cr, sp, cp, sy, cy) = (r.sin(), r.cos(), p.sin(), p.cos(), y.sin(), y.cos());
+    Quaternion { w: cr * cp * cy + sr * sp * sy, x: sr * cp * cy - cr * sp * sy, y: cr * sp * cy + sr * cp * sy, z: cr * cp * sy - sr * sp * cy }
+}
+
+/// What reading a log found.
+#[derive(Debug, Clone, Default)]
+pub struct ReadReport {
+    pub metadata: BTreeMap<String, String>,
+    pub attachments: BTreeMap<String, Vec<u8>>,
+    /// Messages per topic.
+    pub counts: BTreeMap<String, u64>,
+    /// The file ended with its summary and footer, every CRC matching.
+    pub complete: bool,
+    /// Where reading stopped early, and why.
+    pub damage: Option<Damage>,
+    pub bytes: u64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Damage {
+    pub offset: u64,
+    pub what: String,
+}
+
+impl std::fmt::Display for Damage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "at byte {}: {}", self.offset, self.what)
+    }
+}
+
+/// One message as the reader hands it on.
+pub struct Message<'a> {
+    pub topic: &'a str,
+    pub log_time: u64,
+    pub data: &'a [u8],
+    /// The file's attachments read so far (the writer puts them before any message).
+    pub attachments: &'a BTreeMap<String, Vec<u8>>,
+    pub metadata: &'a BTreeMap<String, String>,
+}
+
+const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+
+/// Reads a log from start to end, handing every message to `each`, checking
+/// every CRC (chunks, attachments, the data section, the summary). A damaged
+/// or truncated file stops at the damage: the messages before it have been
+/// handed on, and the report says where and why. An `Err` from `each` stops
+/// reading and is returned as the error. A log of another format or version
+/// is refused before any message.
+pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -> Result<ReadReport, LogError> {
+    let fmt = |what: String| LogError::Format { file: path.to_path_buf(), what };
+    let file = File::open(path).map_err(|source| LogError::Io { file: path.to_path_buf(), source })?;
+    let mut r = std::io::BufReader::with_capacity(1 << 16, file);
+    let mut report = ReadReport::default();
+    let mut hasher = crc32fast::Hasher::new();
+    let mut magic = [0u8; 8];
+    if r.read_exact(&mut magic).is_err() || &magic != MAGIC {
+        return Err(fmt("not an MCAP file (no MCAP magic at its start)".into()));
+    }
+    hasher.update(&magic);
+    let mut offset = 8u64;
+    let mut channels: BTreeMap<u16, String> = BTreeMap::new();
+    let mut in_data = true;
+    let mut body = Vec::new();
+    let mut checked_format = false;
+    let damage = |offset: u64, what: String| Some(Damage { offset, what });
+    loop {
+        let mut head = [0u8; 9];
+        match read_full(&mut r, &mut head) {
+            Ok(0) => {
+                report.damage = damage(offset, "the file ends without its data-end record and footer (a writer that did not finish: killed, or still writing)".into());
+                break;
+            }
+            Ok(9) => {}
+            Ok(n) if n == 8 && in_data == false => {
+                // the closing magic is 8 bytes
+                if &head[..8] == MAGIC {
+                    report.complete = true;
+                } else {
+                    report.damage = damage(offset, "the file does not end with the MCAP magic".into());
+                }
+                break;
+            }
+            Ok(n) => {
+                report.damage = damage(offset, format!("the file ends inside a record header ({n} of 9 bytes)"));
+                break;
+            }
+            Err(e) => return Err(LogError::Io { file: path.to_path_buf(), source: e }),
+        }
+        let opcode = head[0];
+        let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
+        if opcode == 0 || len > MAX_RECORD {
+            report.damage = damage(offset, format!("a record with opcode {opcode:#04x} and length {len} is not MCAP (corrupted)"));
+            break;
+        }
+        body.resize(len as usize, 0);
+        let got = read_full(&mut r, &mut body).map_err(|e| LogError::Io { file: path.to_path_buf(), source: e })?;
+        if got < body.len() {
+            report.damage = damage(offset, format!("a record (opcode {opcode:#04x}) of {len} bytes is cut short after {got} (truncated file)"));
+            break;
+        }
+        let record_offset = offset;
+        offset += 9 + len;
+        if in_data && opcode != 0x0F {
+            hasher.update(&head);
+            hasher.update(&body);
+        }
+        let rec = match mcap::parse_record(opcode, &body) {
+            Ok(rec) => rec,
+            Err(e) => {
+                report.damage = damage(record_offset, format!("a record (opcode {opcode:#04x}) does not parse: {e}"));
+                break;
+            }
+        };
+        use mcap::records::Record;
+        let mut stop = None;
+        match rec {
+            Record::Header(h) => {
+                if !h.profile.is_empty() {
+                    return Err(fmt(format!("MCAP profile `{}` is not a quad log's", h.profile)));
+                }
+            }
+            Record::Metadata(m) if m.name == "quad" => {
+                let f = m.metadata.get("format").cloned().unwrap_or_default();
+                let v = m.metadata.get("format_version").cloned().unwrap_or_default();
+                if f != FORMAT {
+                    return Err(fmt(format!("metadata says format `{f}`, not `{FORMAT}`")));
+                }
+                if v != FORMAT_VERSION {
+                    return Err(fmt(format!("written in {FORMAT} format version {v}; this quadd reads version {FORMAT_VERSION} only (replay it with the quadd that wrote it)")));
+                }
+                checked_format = true;
+                report.metadata = m.metadata;
+            }
+            Record::Attachment { header, data, .. } => {
+                report.attachments.insert(header.name, data.into_owned());
+            }
+            Record::Channel(c) => {
+                channels.insert(c.id, c.topic);
+            }
+            Record::Message { header, data } => {
+                stop = deliver(&channels, header.channel_id, header.log_time, &data, checked_format, &mut report, &mut each).err();
+            }
+            Record::Chunk { header, data } => {
+                let reader = match mcap::read::ChunkReader::new(header, &data) {
+                    Ok(c) => c,
+                    Err(e) => {
+                        report.damage = damage(record_offset, format!("a chunk cannot be read: {e}"));
+                        break;
+                    }
+                };
+                let mut bad = None;
+                for rec in reader {
+                    match rec {
+                        Ok(Record::Channel(c)) => {
+                            channels.insert(c.id, c.topic);
+                        }
+                        Ok(Record::Message { header, data }) => {
+                            if let Err(e) = deliver(&channels, header.channel_id, header.log_time, &data, checked_format, &mut report, &mut each) {
+                                stop = Some(e);
+                                break;
+                            }
+                        }
+                        Ok(_) => {}
+                        Err(e) => {
+                            bad = Some(format!("a chunk is damaged ({e}); the messages before it in that chunk were read"));
+                            break;
+                        }
+                    }
+                }
+                if let Some(b) = bad {
+                    report.damage = damage(record_offset, b);
+                    break;
+                }
+            }
+            Record::DataEnd(d) => {
+                in_data = false;
+                let crc = std::mem::replace(&mut hasher, crc32fast::Hasher::new()).finalize();
+                if d.data_section_crc != 0 && d.data_section_crc != crc {
+                    report.damage = damage(record_offset, format!("the data section's CRC is {crc:#010x}, the file says {:#010x} (a byte was changed)", d.data_section_crc));
+                    break;
+                }
+            }
+            Record::Footer(_) => {}
+            _ => {}
+        }
+        if let Some(e) = stop {
+            return Err(fmt(format!("at the message in the record at byte {record_offset}: {e}")));
+        }
+    }
+    report.bytes = offset;
+    if !checked_format && report.damage.is_none() {
+        return Err(fmt(format!("no `quad` metadata: not a log written by quadd ({FORMAT})")));
+    }
+    Ok(report)
+}
+
+fn deliver(
+    channels: &BTreeMap<u16, String>,
+    id: u16,
+    log_time: u64,
+    data: &[u8],
+    checked_format: bool,
+    report: &mut ReadReport,
+    each: &mut impl FnMut(&Message) -> Result<(), String>,
+) -> Result<(), String> {
+    if !checked_format {
+        return Err(format!("a message before the `quad` metadata: not a log written by quadd ({FORMAT})"));
+    }
+    let topic = channels.get(&id).map_or("?", |s| s.as_str());
+    *report.counts.entry(topic.to_string()).or_insert(0) += 1;
+    each(&Message { topic, log_time, data, attachments: &report.attachments, metadata: &report.metadata })
+}
+
+fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match r.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(n)
+}
+
+/// A cycle frame from a `/quad/cycle` message.
+pub fn cycle_frame(m: &Message) -> Result<CycleFrame, FrameError> {
+    CycleFrame::from_bytes(m.data)
+}
