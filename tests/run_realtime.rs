@@ -11,7 +11,9 @@ use quad_can::fdcanusb::FdcanusbTransport;
 use quad_can::{CommandLimits, JointUnits, Mode, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport};
 use serde_json::Value;
 
-const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+#[path = "common/rt.rs"]
+mod common;
+use common::{ROOT, instance, rt_lock, vm_tolerant_config};
 
 fn dir() -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("quadd-rt-{}", std::process::id()));
@@ -27,7 +29,7 @@ fn scenario(name: &str, text: &str) -> std::path::PathBuf {
 
 fn quadd() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_quadd"));
-    c.current_dir(ROOT);
+    c.current_dir(ROOT).env("QUAD_INSTANCE", instance());
     c
 }
 
@@ -94,11 +96,12 @@ fn kill(child: &mut Child, signal: i32) {
 
 #[test]
 fn in_real_time_the_simulated_robot_stands_up_and_sits_down() {
+    let _rt = rt_lock();
     let sc = scenario("rt.toml", "duration = 9.0\n[[at]]\nt = 0.5\ndo = \"stand\"\n[[at]]\nt = 5.0\ndo = \"sit\"\n");
     let out = dir().join("rt.json");
     let mut v = Value::Null;
     twice("stand and sit in real time", || {
-        let o = quadd().args(["run", "--sim", "--quiet", "--scenario"]).arg(&sc).arg("--summary-json").arg(&out).output().unwrap();
+        let o = quadd().args(["run", "--sim", "--quiet", "--config"]).arg(vm_tolerant_config()).arg("--scenario").arg(&sc).arg("--summary-json").arg(&out).output().unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         v = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
         if v["faults"].as_array().unwrap().is_empty() { Ok(()) } else { Err(format!("faults: {}", v["faults"])) }
@@ -118,10 +121,21 @@ fn in_real_time_the_simulated_robot_stands_up_and_sits_down() {
 
 #[test]
 fn sigterm_sits_a_standing_robot_down_then_stops() {
+    let _rt = rt_lock();
     let sc = scenario("term.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n");
     let out = dir().join("term.json");
     twice("SIGTERM sits it down", || {
-        let mut child = quadd().args(["run", "--sim", "--scenario"]).arg(&sc).arg("--summary-json").arg(&out).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+        let mut child = quadd()
+            .args(["run", "--sim", "--config"])
+            .arg(vm_tolerant_config())
+            .arg("--scenario")
+            .arg(&sc)
+            .arg("--summary-json")
+            .arg(&out)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
         let lines = lines_of(child.stdout.take().unwrap());
         let mut seen = Vec::new();
         let r = wait_for(&lines, "standing_up → standing", Duration::from_secs(20), &mut seen).and_then(|()| {
@@ -155,13 +169,15 @@ fn modes(paths: &[String]) -> Vec<(u8, Mode)> {
 
 #[test]
 fn killed_with_sigkill_while_standing_the_servos_fall_into_timeout_damping() {
+    let _rt = rt_lock();
     // the robot: `quadd sim serve`, one pty per bus, outliving the daemon
     let mut server = quadd().args(["sim", "serve", "--per-bus", "--seconds", "60"]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
     let paths = pty_paths(&mut server);
     assert!(paths.iter().all(|p| p.starts_with("/dev/pts/")), "{paths:?}");
     // the daemon over those fdcanusbs, as on hardware: the configuration on disk, idle until the scenario asks
     let sc = scenario("hw.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n");
-    let mut daemon = quadd().args(["run", "--config", "config/quad_v2.toml", "--fdcanusb", &paths.join(","), "--scenario"]).arg(&sc).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let mut daemon =
+        quadd().arg("run").arg("--config").arg(vm_tolerant_config()).args(["--fdcanusb", &paths.join(","), "--scenario"]).arg(&sc).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
     let lines = lines_of(daemon.stdout.take().unwrap());
     let mut seen = Vec::new();
     let r = wait_for(&lines, "standing_up → standing", Duration::from_secs(20), &mut seen);
@@ -200,6 +216,7 @@ fn killed_with_sigkill_while_standing_the_servos_fall_into_timeout_damping() {
 
 #[test]
 fn provisioning_writes_reads_back_and_run_refuses_servos_that_differ() {
+    let _rt = rt_lock();
     let mut server = quadd().args(["sim", "serve", "--per-bus", "--seconds", "60"]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
     let paths = pty_paths(&mut server);
     let devices = paths.join(",");

@@ -152,6 +152,7 @@ struct RawConfig {
     stand: Stand,
     safety: Safety,
     poses: Poses,
+    teleop: Teleop,
 }
 
 /// Loop timing and environment.
@@ -304,6 +305,16 @@ pub struct Stand {
     pub height_correction_max_m: f64,
 }
 
+/// Operator commands from outside the daemon (IPC clients, the gamepad).
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Teleop {
+    /// Bounds of a commanded chassis velocity: vx, vy (m/s), yaw rate (rad/s); commands beyond are clamped.
+    pub max_velocity: [f64; 3],
+    /// A velocity stream (gamepad, `quadd ctl drive`) older than this is stale: walking stops, standing stays.
+    pub stream_timeout_s: f64,
+}
+
 /// What makes the controller fault, and how it stops.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -359,6 +370,7 @@ pub struct RobotConfig {
     pub stand: Stand,
     pub safety: Safety,
     pub poses: Poses,
+    pub teleop: Teleop,
     /// The URDF's text when this is the built-in copy.
     pub built_in_urdf: Option<&'static str>,
     /// The configuration's own text, as read (logs store it, so that a log says what ran).
@@ -418,6 +430,18 @@ impl RobotConfig {
             }
         }
         positive("homing.velocity_turns_per_s", raw.homing.velocity_turns_per_s)?;
+        for (k, v, max) in [
+            ("teleop.max_velocity[0] (vx, m/s)", raw.teleop.max_velocity[0], 3.0),
+            ("teleop.max_velocity[1] (vy, m/s)", raw.teleop.max_velocity[1], 3.0),
+            ("teleop.max_velocity[2] (yaw rate, rad/s)", raw.teleop.max_velocity[2], 6.0),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= max) {
+                return Err(invalid(k, format!("must be in (0, {max}], got {v}")));
+            }
+        }
+        if !(raw.teleop.stream_timeout_s.is_finite() && raw.teleop.stream_timeout_s >= 0.02 && raw.teleop.stream_timeout_s <= 2.0) {
+            return Err(invalid("teleop.stream_timeout_s", format!("must be in [0.02, 2] s (a stale stream must stop the robot soon), got {}", raw.teleop.stream_timeout_s)));
+        }
         positive("homing.max_torque_nm", raw.homing.max_torque_nm)?;
         positive("poses.deploy_velocity_limit_turns_per_s", raw.poses.deploy_velocity_limit_turns_per_s)?;
         let (h, l, st, sf) = (&raw.homing, &raw.limits, &raw.stand, &raw.safety);
@@ -555,6 +579,7 @@ impl RobotConfig {
             poses: raw.poses,
             built_in_urdf: None,
             text: text.to_string(),
+            teleop: raw.teleop,
         })
     }
 

@@ -8,6 +8,7 @@
 //! controller (quad-control) is only called, never changed, by replay.
 
 pub mod frame;
+pub mod ipc;
 pub mod log;
 pub mod replay;
 

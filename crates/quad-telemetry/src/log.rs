@@ -475,7 +475,8 @@ impl Drop for LogWriter {
 
 /// World ← chassis for Z-Y-X Euler angles.
 pub fn quat_zyx(roll: f64, pitch: f64, yaw: f64) -> Quaternion {
-    let (r, p, y) = (roll.is_finite().then_some(roll).unwrap_or(0.0) / 2.0, pitch.is_finite().then_some(pitch).unwrap_or(0.0) / 2.0, yaw.is_finite().then_some(yaw).unwrap_or(0.0) / 2.0);
+    let half = |a: f64| if a.is_finite() { a / 2.0 } else { 0.0 };
+    let (r, p, y) = (half(roll), half(pitch), half(yaw));
     let (sr, cr, sp, cp, sy, cy) = (r.sin(), r.cos(), p.sin(), p.cos(), y.sin(), y.cos());
     Quaternion { w: cr * cp * cy + sr * sp * sy, x: sr * cp * cy - cr * sp * sy, y: cr * sp * cy + sr * cp * sy, z: cr * cp * sy - sr * sp * cy }
 }
@@ -549,7 +550,7 @@ pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -
                 break;
             }
             Ok(9) => {}
-            Ok(n) if n == 8 && in_data == false => {
+            Ok(8) if !in_data => {
                 // the closing magic is 8 bytes
                 if &head[..8] == MAGIC {
                     report.complete = true;
@@ -592,10 +593,8 @@ pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -
         use mcap::records::Record;
         let mut stop = None;
         match rec {
-            Record::Header(h) => {
-                if !h.profile.is_empty() {
-                    return Err(fmt(format!("MCAP profile `{}` is not a quad log's", h.profile)));
-                }
+            Record::Header(h) if !h.profile.is_empty() => {
+                return Err(fmt(format!("MCAP profile `{}` is not a quad log's", h.profile)));
             }
             Record::Metadata(m) if m.name == "quad" => {
                 let f = m.metadata.get("format").cloned().unwrap_or_default();

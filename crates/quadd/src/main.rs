@@ -12,6 +12,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bus_cmd;
+mod ipc;
 mod model_cmd;
 mod rt;
 mod rt_run;
@@ -93,11 +94,37 @@ enum Command {
         log: Option<PathBuf>,
         #[command(flatten)]
         log_opts: LogOpts,
+        #[command(flatten)]
+        ipc: ipc::IpcArgs,
     },
-    /// Logs: `quadd log info FILE`, `quadd log export FILE --csv`.
+    /// Record a running daemon (`quadd log --out FILE`, its own process, subscribed
+    /// to the state bus), or read logs (`quadd log info FILE`, `quadd log export FILE --csv`).
     Log {
         #[command(subcommand)]
-        command: telemetry::LogCommand,
+        command: Option<telemetry::LogCommand>,
+        /// Record the daemon's cycles into this MCAP file until it stops, a signal, or --duration.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Stop recording after this many seconds.
+        #[arg(long, value_parser = positive_f64)]
+        duration: Option<f64>,
+        /// Wait this long for the daemon to appear, s.
+        #[arg(long, default_value_t = 10.0, value_parser = positive_f64)]
+        wait: f64,
+        #[command(flatten)]
+        log_opts: LogOpts,
+        #[command(flatten)]
+        ipc: ipc::IpcArgs,
+    },
+    /// Send a running daemon a command and print its answer (accepted, or refused and why).
+    Ctl {
+        #[command(subcommand)]
+        command: ipc::CtlCommand,
+        /// The answer as JSON.
+        #[arg(long, global = true)]
+        json: bool,
+        #[command(flatten)]
+        ipc: ipc::IpcArgs,
     },
     /// Re-run the controller on a log's inputs and compare every output bit for bit.
     Replay {
@@ -169,9 +196,15 @@ fn main() -> ExitCode {
         Command::Bus { config, json, command } => bus_cmd::run(config.as_deref(), json, command),
         Command::Servos { config, command } => servos_cmd::run(config.as_deref(), command),
         Command::Sim { config, command } => sim_cmd::run(config.as_deref(), command).map(|t| (t, true)),
-        Command::Log { command } => telemetry::run_log(command),
+        Command::Log { command: Some(command), .. } => telemetry::run_log(command),
+        Command::Log { command: None, out: Some(out), duration, wait, log_opts, ipc } => {
+            let opts = quad_telemetry::log::LogOptions { flush_every_s: 0.05, ..log_opts.options() };
+            ipc::run_logger(&ipc, &out, opts, duration, wait).map(|t| (t, true))
+        }
+        Command::Log { command: None, out: None, .. } => Err("quadd log: give --out FILE to record a running daemon, or `info FILE` / `export FILE --csv`".into()),
+        Command::Ctl { command, json, ipc } => ipc::run_ctl(&ipc, &command, json),
         Command::Replay { file, json } => telemetry::run_replay(&file, json),
-        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet, log, log_opts } => {
+        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet, log, log_opts, ipc } => {
             if lockstep {
                 run_cmd::run(run_cmd::RunOptions { config, scenario, lockstep, summary_json, quiet, log, log_options: log_opts.options() }).map(|t| (t, true))
             } else {
@@ -181,7 +214,7 @@ fn main() -> ExitCode {
                     _ => rt_run::Link::Sim,
                 };
                 let rt = rt::RtSetup { fifo_priority: (!no_rt).then_some(rt_priority), cpu, lock_memory: !no_rt };
-                rt_run::run(rt_run::RtOptions { config, scenario, summary_json, quiet, link, rate_hz: rate, rt }).map(|t| (t, true))
+                rt_run::run(rt_run::RtOptions { config, scenario, summary_json, quiet, link, rate_hz: rate, rt, ipc, log, log_options: log_opts.options() }).map(|t| (t, true))
             }
         }
     };

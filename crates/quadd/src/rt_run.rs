@@ -14,7 +14,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
 use crossbeam_queue::ArrayQueue;
 use nalgebra::Vector3;
@@ -53,6 +53,10 @@ pub struct RtOptions {
     pub link: Link,
     pub rate_hz: Option<f64>,
     pub rt: RtSetup,
+    pub ipc: crate::ipc::IpcArgs,
+    /// Record the run (the logger on its own thread; the loop never waits for it).
+    pub log: Option<PathBuf>,
+    pub log_options: quad_telemetry::log::LogOptions,
 }
 
 /// What the simulator's thread is asked to do.
@@ -73,6 +77,11 @@ extern "C" fn on_signal(_: libc::c_int) {
 struct Mailboxes {
     /// The operator's latest command (capacity 1: the latest wins).
     command: ArrayQueue<OperatorCommand>,
+    /// The sequence number of the latest e-stop (0: none): read by the loop every
+    /// cycle before anything else, so an e-stop from any source always wins.
+    estop_seq: AtomicU32,
+    /// Cycle frames for the in-daemon logger (the oldest go when it is behind).
+    frames: Option<Arc<ArrayQueue<quad_telemetry::CycleFrame>>>,
     /// Cycle records for the printer and the scorer (the oldest go when full).
     records: ArrayQueue<CycleRecord>,
     /// The IMU's latest sample.
@@ -104,7 +113,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let bus_ok = |b| map.entries().iter().any(|e| e.bus == b);
     let scenario = match (&opts.scenario, cfg.is_built_in(), hardware) {
         (Some(p), _, _) => Scenario::load(p, &servo_ok, &bus_ok)?,
-        (None, _, true) => return Err("a hardware run needs --scenario (operator commands over IPC come with the telemetry issue); it starts idle and moves only when the scenario asks".into()),
+        // on hardware with no scenario: idle until an operator asks (`quadd ctl`), until a signal
+        (None, _, true) => Scenario { file: PathBuf::from("<none: commands over IPC>"), duration_s: f64::INFINITY, world: Default::default(), entries: Vec::new() },
         (None, false, false) => Scenario::load(&cfg.file.parent().unwrap_or(Path::new(".")).join("scenarios/demo.toml"), &servo_ok, &bus_ok)?,
         (None, true, false) => Scenario::parse(crate::scenario::DEMO, Path::new("<built-in>/scenarios/demo.toml"), &servo_ok, &bus_ok)?,
     };
@@ -154,8 +164,11 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         eprintln!("warning: no IMU on this transport (the pi3hat's comes with the Pi issue): the attitude is taken as level and tilt is not checked");
     }
     let period_ns = (1e9 / rate).round() as u64;
+    let frames = opts.log.as_ref().map(|_| Arc::new(ArrayQueue::new(2048)));
     let mb = Arc::new(Mailboxes {
         command: ArrayQueue::new(1),
+        estop_seq: AtomicU32::new(0),
+        frames: frames.clone(),
         records: ArrayQueue::new(8192),
         imu: ArrayQueue::new(1),
         truth: ArrayQueue::new(8192),
@@ -210,6 +223,25 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let max_velocity = params.bounds.iter().map(|b| b.velocity_rad_s).fold(0.0, f64::max);
     let limits = CommandLimits { max_torque_nm: cfg.servo.max_torque_nm, max_velocity_rad_s: max_velocity, max_watchdog_timeout_s: cfg.servo.watchdog_timeout_s };
     let specs: Vec<ServoSpec> = map.entries().iter().map(|e| ServoSpec { address: ServoAddress { bus: e.bus, id: e.can_id }, units: JointUnits::new(e.direction) }).collect();
+    let source = match &opts.link {
+        Link::Sim => "real-time simulation",
+        Link::SocketCan(_) => "socketcan",
+        Link::Fdcanusb(_) => "fdcanusb",
+    };
+    let meta = crate::telemetry::log_meta(&cfg, &params, rate, source)?;
+    let logger_done = Arc::new(AtomicBool::new(false));
+    let logger = match (&opts.log, &frames) {
+        (Some(path), Some(q)) => Some(crate::telemetry::Logger::spawn(path.clone(), meta.clone(), opts.log_options, crate::telemetry::Feed::Queue(q.clone(), logger_done.clone()))?),
+        _ => None,
+    };
+    // without IPC the run goes on (driven by its scenario), and says so
+    let mut hub = match crate::ipc::Hub::open(&opts.ipc, &meta, cfg.teleop) {
+        Ok(h) => Some(h),
+        Err(e) => {
+            eprintln!("warning: no operator commands over IPC: {e}");
+            None
+        }
+    };
     let ctrl = Controller::new(params, model.clone());
     if !opts.quiet {
         println!(
@@ -227,22 +259,31 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     }
 
     // the loop's thread
-    let (mb_rt, link, rt) = (mb.clone(), opts.link.clone(), opts.rt);
+    let (mb_rt, link, rt, ipc_args) = (mb.clone(), opts.link.clone(), opts.rt, opts.ipc.clone());
     let loop_thread = std::thread::Builder::new()
         .name("rt".into())
-        .spawn(move || -> Result<(LoopStats, Vec<String>), String> {
+        .spawn(move || -> Result<LoopOutcome, String> {
             let (warnings, done) = prepare_thread(&rt);
+            // the state bus's publisher lives on this thread (iceoryx2 ports are not Send)
+            let mut bus_pub = match crate::ipc::StateBus::open(&ipc_args) {
+                Ok(b) => Some(b),
+                Err(e) => {
+                    eprintln!("warning: no state bus: {e}");
+                    None
+                }
+            };
             let refs: Vec<(u8, &str)> = link_paths.iter().map(|(b, p)| (*b, p.as_str())).collect();
-            match link {
+            let stats = match link {
                 Link::SocketCan(_) => {
                     let t = SocketCanTransport::open(&refs).map_err(|e| e.to_string())?;
-                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns).map(|s| (s, [warnings, done].concat()))
+                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub)
                 }
                 _ => {
                     let t = FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string())?;
-                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns).map(|s| (s, [warnings, done].concat()))
+                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub)
                 }
-            }
+            }?;
+            Ok((stats, [warnings, done].concat(), bus_pub.as_ref().map_or((0, 0), |b| (b.published, b.failures))))
         })
         .map_err(|e| e.to_string())?;
 
@@ -263,6 +304,16 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let mut ending: Option<(f64, bool)> = None;
     let duration = scenario.duration_s;
     let mut sim_failed = false;
+    // every operator command, whatever its source, goes through here (see ipc.rs: arbitration)
+    let send = |op: &mut OperatorCommand, request: Request| -> u32 {
+        *op = OperatorCommand { seq: op.seq + 1, request };
+        if matches!(request, Request::Estop) {
+            mb.estop_seq.store(op.seq, Ordering::Release);
+        } else {
+            mb.command.force_push(*op);
+        }
+        op.seq
+    };
     loop {
         let t = secs(now_ns());
         if loop_thread.is_finished() {
@@ -286,8 +337,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             let state = last_rec.map(|r| r.state);
             // standing: sit down; standing up: sit once it stands
             if !asked && state == Some(State::Standing) {
-                op = OperatorCommand { seq: op.seq + 1, request: Request::Sit };
-                mb.command.force_push(op);
+                send(&mut op, Request::Sit);
                 ending = Some((at, true));
             }
             let settled = !matches!(state, Some(State::Standing | State::SittingDown | State::StandingUp));
@@ -303,8 +353,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             }
             match e.action {
                 Action::Operator(request) => {
-                    op = OperatorCommand { seq: op.seq + 1, request };
-                    mb.command.force_push(op);
+                    send(&mut op, request);
                     say(opts.quiet, t, &format!("operator: {}", request.name()));
                 }
                 Action::Push { force, seconds } => {
@@ -329,14 +378,34 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             }
             last_truth = Some(s);
         }
+        if ending.is_none()
+            && let Some(hub) = hub.as_mut()
+        {
+            hub.poll(|request| {
+                let seq = send(&mut op, request);
+                say(opts.quiet, t, &format!("operator (ipc): {} as command {seq}", request.name()));
+                seq
+            });
+        }
         while let Some(rec) = mb.records.pop() {
             narrator.record(secs(rec.time_ns), &rec, &op.request, segments.last_mut());
+            if let Some(h) = hub.as_mut() {
+                h.on_record(&rec);
+            }
             last_rec = Some(rec);
         }
         std::thread::sleep(std::time::Duration::from_millis(1));
     }
     mb.quit.store(true, Ordering::Relaxed);
     let joined = loop_thread.join();
+    if let Some(h) = hub.as_mut() {
+        h.close();
+    }
+    logger_done.store(true, Ordering::Release);
+    let log_stats = match logger {
+        Some(l) => Some(l.join()?),
+        None => None,
+    };
     mb.sim_stop.store(true, Ordering::Relaxed);
     if let Some(h) = sim_thread {
         match h.join() {
@@ -346,7 +415,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             Ok(Ok(())) => {}
         }
     }
-    let (stats, notes) = match joined {
+    let (stats, notes, (published, publish_failures)) = match joined {
         Ok(r) => r?,
         Err(_) => return Err("the real-time loop panicked (a stop was sent to every servo)".into()),
     };
@@ -370,6 +439,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         "bus_errors": rec.bus_errors,
         "limit_code_cycles": rec.limit_code_cycles,
         "loop": { "rate_hz": rate, "lockstep": false, "cycles": stats.cycles, "overruns": stats.overruns, "timing": stats.to_json(), "setup": notes },
+        "ipc": { "instance": opts.ipc.instance, "published": published, "publish_failures": publish_failures, "requests": hub.as_ref().map_or(0, |h| h.received), "available": hub.is_some() },
+        "log": log_stats.as_ref().map(|s| json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes })),
         "segments": segments.iter().map(Segment::to_json).collect::<Vec<_>>(),
     });
     if let Some(path) = &opts.summary_json {
@@ -405,6 +476,10 @@ impl Drop for QuitOnDrop {
     }
 }
 
+/// What the loop's thread returns: its statistics, the set-up notes, and the
+/// state bus's (published, failed) counts.
+type LoopOutcome = (LoopStats, Vec<String>, (u64, u64));
+
 /// One device per bus of the servo map, in bus order.
 fn pair(buses: &[u8], devices: Vec<String>, flag: &str) -> Result<Vec<(u8, String)>, String> {
     if devices.len() != buses.len() || devices.iter().any(|d| d.is_empty()) {
@@ -415,7 +490,7 @@ fn pair(buses: &[u8], devices: Vec<String>, flag: &str) -> Result<Vec<(u8, Strin
 
 /// The loop: wait for the deadline, one bus exchange, one cycle function,
 /// hand the record over, never wait for anyone. Ends with a stop to every servo.
-fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailboxes, period_ns: u64) -> Result<LoopStats, String> {
+fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailboxes, period_ns: u64, state_bus: &mut Option<crate::ipc::StateBus>) -> Result<LoopStats, String> {
     let mut commands = [ServoCommand::Query; SERVOS];
     let mut op = OperatorCommand::default();
     let mut imu = ImuInput::default();
@@ -430,6 +505,11 @@ fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailbo
             if let Some(c) = mb.command.pop() {
                 op = c;
             }
+            // an e-stop newer than the command wins
+            let e = mb.estop_seq.load(Ordering::Acquire);
+            if e > op.seq {
+                op = OperatorCommand { seq: e, request: Request::Estop };
+            }
             // a sample is valid for the cycle it arrives in: a stalled IMU is a missing one
             imu.valid = false;
             if let Some(s) = mb.imu.pop() {
@@ -441,12 +521,15 @@ fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailbo
             let late = now_ns().saturating_sub(start);
             let window = ((period_ns as f64 * BUS_SHARE) as u64).saturating_sub(late).max(period_ns / 5);
             let reply_deadline = bus.transport.now() + window;
+            let bus_t0 = now_ns();
             let report = bus.cycle(&commands, reply_deadline).map_err(|e| format!("the bus refused the controller's commands: {e}"))?;
+            let bus_t1 = now_ns();
             let mut input = CycleInput { time_ns: start, command: op, diag_ack: ack.take(), bus_errors: report.bus_errors, overrun_streak: streak, imu, ..Default::default() };
             for (i, h) in bus.health().iter().enumerate() {
                 input.servos[i] = ServoInput { fresh: h.fresh, state: h.last.map(|(s, _)| s) };
             }
             let out = ctrl.step(&input);
+            let compute_ns = now_ns().saturating_sub(bus_t1);
             commands = out.commands;
             if let Some(req) = out.diag {
                 // homing's requests: one per cycle, within this period and the next at most
@@ -458,6 +541,29 @@ fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailbo
                 ack = Some(DiagAck { seq: req.seq, ok });
             }
             mb.records.force_push(out.record);
+            // the cycle, complete, to the state bus (and the in-daemon logger): never waits
+            let mut f = quad_telemetry::CycleFrame::new(&input, &out);
+            let (sent, received) = bus.frames();
+            f.tap(sent, received);
+            f.timing = quad_telemetry::frame::LoopTiming {
+                period_ns,
+                wake_late_ns: late,
+                bus_ns: bus_t1.saturating_sub(bus_t0),
+                compute_ns,
+                overruns: dl.stats.overruns,
+                replies: report.replies as u32,
+                missing: report.missing as u32,
+                malformed: report.malformed as u32,
+                late: report.late as u32,
+                stray: report.stray as u32,
+                _pad: 0,
+            };
+            if let Some(b) = state_bus.as_mut() {
+                b.publish(&f);
+            }
+            if let Some(q) = &mb.frames {
+                q.force_push(f);
+            }
             streak = dl.end_cycle() as u32;
         }
         Ok(())

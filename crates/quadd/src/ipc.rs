@@ -1,0 +1,571 @@
+//! The daemon's state bus and command channel over iceoryx2, and the two
+//! clients that live in `quadd`: the logger process (`quadd log --out`) and
+//! `quadd ctl`.
+//!
+//! The real-time thread only publishes (a loan, a copy, a send: no syscall,
+//! no notification); safe overflow means a subscriber that stops reading loses
+//! its oldest frames and never slows the loop. Everything an operator sends
+//! arrives on the daemon's main thread, which validates and clamps it and
+//! hands it to the loop through its lock-free slot.
+//!
+//! **Arbitration** (one rule for every source — the scenario, IPC clients, and
+//! later the gamepad):
+//! 1. An e-stop from any source wins: it bypasses the command slot (the loop
+//!    reads it first, every cycle), and the controller latches it until `clear`.
+//! 2. Mode changes (stand, sit, posture, walk with a held velocity, stop,
+//!    clear) form one stream in arrival order: the latest wins, each is
+//!    acknowledged with the controller's own answer (a command replaced before
+//!    the loop took it is answered "superseded").
+//! 3. A velocity stream (`quadd ctl drive`, the gamepad) takes over while it is
+//!    fresh: each new sample becomes a walk command, clamped to
+//!    `teleop.max_velocity`. Silent for `teleop.stream_timeout_s`, it is stale:
+//!    the daemon sends `stop` (walking ends, standing stays).
+//!
+//! Stale resources of a killed process (kill -9) are removed when a node
+//! starts (iceoryx2's dead-node cleanup, also run explicitly). The root
+//! directory (default `/tmp/iceoryx2`) is `--ipc-root` or `QUAD_IPC_ROOT`;
+//! under systemd give the daemon and the logger the same one (with
+//! `PrivateTmp=yes` each unit has its own /tmp, and they would not meet).
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use clap::{Args, Subcommand};
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections as _;
+use iceoryx2::prelude::*;
+use quad_config::Teleop;
+use quad_control::{CommandResult, CycleRecord, Gait, PostureRequest, Request};
+use quad_telemetry::CycleFrame;
+use quad_telemetry::frame::request as code;
+use quad_telemetry::ipc::{CYCLE_BUFFER, DriveCommand, MAX_SUBSCRIBERS, ModeRequest, ModeResponse, service};
+use quad_telemetry::log::{LogMeta, LogOptions, LogWriter};
+use serde_json::json;
+
+use crate::rt::now_ns;
+
+/// Which daemon, and where iceoryx2 keeps its files.
+#[derive(Args, Clone, Debug)]
+pub struct IpcArgs {
+    /// Instance name: the services are `quad/NAME/…` (several daemons, parallel tests).
+    #[arg(long, env = "QUAD_INSTANCE", default_value = "quadd", global = true)]
+    pub instance: String,
+    /// iceoryx2's root directory (default /tmp/iceoryx2); the daemon and its clients must agree.
+    #[arg(long, env = "QUAD_IPC_ROOT", global = true)]
+    pub ipc_root: Option<PathBuf>,
+}
+
+pub type CycleService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, CycleFrame, ()>;
+type BytesService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
+type DriveService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, DriveCommand, ()>;
+type ModeService = iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, ModeRequest, (), ModeResponse, ()>;
+
+impl IpcArgs {
+    fn check(&self) -> Result<(), String> {
+        let ok = !self.instance.is_empty() && self.instance.len() <= 64 && self.instance.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if ok { Ok(()) } else { Err(format!("--instance `{}`: use 1–64 letters, digits, `-` or `_`", self.instance)) }
+    }
+
+    fn config(&self) -> Result<Config, String> {
+        let mut c = Config::default();
+        if let Some(root) = &self.ipc_root {
+            let s = root.to_str().filter(|s| s.starts_with('/')).ok_or_else(|| format!("--ipc-root {}: must be an absolute UTF-8 path", root.display()))?;
+            let p = Path::new(s.as_bytes()).map_err(|e| format!("--ipc-root {s}: {e:?}"))?;
+            c.global.set_root_path(&p);
+        }
+        Ok(c)
+    }
+
+    /// A node of this process (ports are per thread: one node per thread that uses them).
+    pub fn node(&self, name: &str) -> Result<Node<ipc::Service>, String> {
+        self.check()?;
+        set_log_level_from_env_or(LogLevel::Error);
+        let config = self.config()?;
+        // a killed daemon or client leaves its node behind: remove it before it is in the way
+        let _ = Node::<ipc::Service>::list(&config, |state| {
+            if let NodeState::Dead(view) = state {
+                let _ = view.try_remove_stale_resources();
+            }
+            CallbackProgression::Continue
+        });
+        let name = NodeName::new(name).map_err(|e| format!("node name {name}: {e:?}"))?;
+        NodeBuilder::new().name(&name).config(&config).signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().map_err(|e| format!("iceoryx2: cannot create a node: {e:?}"))
+    }
+
+    fn name(&self, what: &str) -> Result<ServiceName, String> {
+        let s = service(&self.instance, what);
+        ServiceName::new(&s).map_err(|e| format!("service name {s}: {e:?}"))
+    }
+
+    /// The cycle frames: same settings at every end (iceoryx2 refuses to open a service whose settings differ).
+    pub fn cycle_service(&self, node: &Node<ipc::Service>, create: bool) -> Result<CycleService, String> {
+        let b = node
+            .service_builder(&self.name("cycle")?)
+            .publish_subscribe::<CycleFrame>()
+            .enable_safe_overflow(true)
+            .max_publishers(1)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .subscriber_max_buffer_size(CYCLE_BUFFER)
+            .history_size(0);
+        if create { b.open_or_create().map_err(|e| self.open_error("cycle", e)) } else { b.open().map_err(|e| self.open_error("cycle", e)) }
+    }
+
+    fn describe_service(&self, node: &Node<ipc::Service>, create: bool) -> Result<BytesService, String> {
+        let b = node
+            .service_builder(&self.name("describe")?)
+            .publish_subscribe::<[u8]>()
+            .enable_safe_overflow(true)
+            .max_publishers(1)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .subscriber_max_buffer_size(1)
+            .history_size(1);
+        if create { b.open_or_create().map_err(|e| self.open_error("describe", e)) } else { b.open().map_err(|e| self.open_error("describe", e)) }
+    }
+
+    fn drive_service(&self, node: &Node<ipc::Service>) -> Result<DriveService, String> {
+        node.service_builder(&self.name("drive")?)
+            .publish_subscribe::<DriveCommand>()
+            .enable_safe_overflow(true)
+            .max_publishers(8)
+            .max_subscribers(2)
+            .subscriber_max_buffer_size(1)
+            .history_size(0)
+            .open_or_create()
+            .map_err(|e| self.open_error("drive", e))
+    }
+
+    fn mode_service(&self, node: &Node<ipc::Service>, create: bool) -> Result<ModeService, String> {
+        let b = node.service_builder(&self.name("mode")?).request_response::<ModeRequest, ModeResponse>().max_servers(1).max_clients(16).max_active_requests_per_client(4);
+        if create { b.open_or_create().map_err(|e| self.open_error("mode", e)) } else { b.open().map_err(|e| self.open_error("mode", e)) }
+    }
+
+    fn open_error(&self, what: &str, e: impl std::fmt::Debug) -> String {
+        let e = format!("{e:?}");
+        if e.contains("DoesNotExist") {
+            format!("no quadd instance `{}` is running (no service {})", self.instance, service(&self.instance, what))
+        } else {
+            format!("iceoryx2 service {}: {e}", service(&self.instance, what))
+        }
+    }
+}
+
+/// The real-time thread's publisher of cycle frames (created on that thread).
+pub struct StateBus {
+    _node: Node<ipc::Service>,
+    _service: CycleService,
+    publisher: Publisher<ipc::Service, CycleFrame, ()>,
+    pub published: u64,
+    pub failures: u64,
+}
+
+impl StateBus {
+    pub fn open(args: &IpcArgs) -> Result<StateBus, String> {
+        let node = args.node("quadd-rt")?;
+        let service = args.cycle_service(&node, true)?;
+        let publisher = service.publisher_builder().create().map_err(|e| format!("iceoryx2: the cycle publisher: {e:?} (is another daemon running as instance `{}`?)", args.instance))?;
+        Ok(StateBus { _node: node, _service: service, publisher, published: 0, failures: 0 })
+    }
+
+    /// Publishes one frame; never waits (safe overflow), never fails the loop.
+    pub fn publish(&mut self, f: &CycleFrame) {
+        match self.publisher.loan_uninit() {
+            Ok(s) => match s.write_payload(*f).send() {
+                Ok(_) => self.published += 1,
+                Err(_) => self.failures += 1,
+            },
+            Err(_) => self.failures += 1,
+        }
+    }
+}
+
+/// What a finished request is answered with.
+fn response_for(seq: u32, r: &CommandResult) -> ModeResponse {
+    match r {
+        CommandResult::Accepted => ModeResponse::new(seq, true, "accepted"),
+        CommandResult::Refused(why) => ModeResponse::new(seq, false, &format!("refused: {why}")),
+    }
+}
+
+type Active = ActiveRequest<ipc::Service, ModeRequest, (), ModeResponse, ()>;
+
+/// The daemon's main-thread side: describes the run, serves mode requests,
+/// follows velocity streams, answers with the controller's results.
+pub struct Hub {
+    _node: Node<ipc::Service>,
+    _describe: BytesService,
+    describe_pub: Publisher<ipc::Service, [u8], ()>,
+    _mode: ModeService,
+    server: Server<ipc::Service, ModeRequest, (), ModeResponse, ()>,
+    _drive: DriveService,
+    drive_sub: Subscriber<ipc::Service, DriveCommand, ()>,
+    teleop: Teleop,
+    pending: Vec<(u32, Active, Instant)>,
+    drive_active: bool,
+    last_drive_stamp: u64,
+    last_update: Instant,
+    pub received: u64,
+}
+
+impl Hub {
+    pub fn open(args: &IpcArgs, meta: &LogMeta, teleop: Teleop) -> Result<Hub, String> {
+        let node = args.node("quadd")?;
+        let describe = args.describe_service(&node, true)?;
+        let text = meta_json(meta).to_string();
+        let describe_pub = describe.publisher_builder().initial_max_slice_len(text.len()).create().map_err(|e| format!("iceoryx2: describe publisher: {e:?}"))?;
+        let s = describe_pub.loan_slice_uninit(text.len()).map_err(|e| format!("iceoryx2: {e:?}"))?;
+        s.write_from_slice(text.as_bytes()).send().map_err(|e| format!("iceoryx2: {e:?}"))?;
+        let mode = args.mode_service(&node, true)?;
+        let server = mode.server_builder().create().map_err(|e| format!("iceoryx2: the mode server: {e:?} (is another daemon running as instance `{}`?)", args.instance))?;
+        let drive = args.drive_service(&node)?;
+        let drive_sub = drive.subscriber_builder().buffer_size(1).create().map_err(|e| format!("iceoryx2: drive subscriber: {e:?}"))?;
+        Ok(Hub {
+            _node: node,
+            _describe: describe,
+            describe_pub,
+            _mode: mode,
+            server,
+            _drive: drive,
+            drive_sub,
+            teleop,
+            pending: Vec::new(),
+            drive_active: false,
+            last_drive_stamp: 0,
+            last_update: Instant::now(),
+            received: 0,
+        })
+    }
+
+    /// Takes what arrived; returns the requests to hand to the loop, each with
+    /// the sequence number `next_seq` gives it.
+    pub fn poll(&mut self, mut next_seq: impl FnMut(Request) -> u32) {
+        if self.last_update.elapsed() > Duration::from_millis(20) {
+            // late subscribers of the description get its history sample
+            let _ = self.describe_pub.update_connections();
+            self.last_update = Instant::now();
+        }
+        while let Ok(Some(active)) = self.server.receive() {
+            self.received += 1;
+            match validate(&active, &self.teleop) {
+                Ok(request) => {
+                    let seq = next_seq(request);
+                    if matches!(request, Request::Estop) {
+                        // the e-stop is taken by the loop every cycle: answer now
+                        let _ = active.send_copy(ModeResponse::new(seq, true, "accepted: e-stop"));
+                    } else {
+                        self.pending.push((seq, active, Instant::now()));
+                    }
+                }
+                Err(why) => {
+                    let _ = active.send_copy(ModeResponse::new(0, false, &format!("refused: {why}")));
+                }
+            }
+        }
+        // the velocity stream: the latest sample, if fresh
+        let mut latest = None;
+        while let Ok(Some(s)) = self.drive_sub.receive() {
+            latest = Some(*s);
+        }
+        let now = now_ns();
+        let timeout_ns = (self.teleop.stream_timeout_s * 1e9) as u64;
+        if let Some(d) = latest
+            && d.stamp_ns != self.last_drive_stamp
+        {
+            self.last_drive_stamp = d.stamp_ns;
+            let fresh = now.saturating_sub(d.stamp_ns) < timeout_ns && d.stamp_ns <= now + 1_000_000;
+            if fresh && d.velocity.iter().all(|v| v.is_finite()) {
+                let gait = if d.gait == 1 { Gait::Crawl } else { Gait::Trot };
+                next_seq(Request::Walk { gait, velocity: clamp(d.velocity, &self.teleop) });
+                self.drive_active = true;
+            }
+        }
+        if self.drive_active && now.saturating_sub(self.last_drive_stamp) >= timeout_ns {
+            self.drive_active = false;
+            next_seq(Request::Stop);
+        }
+        // unanswered for too long
+        self.pending.retain(|(seq, active, at)| {
+            if at.elapsed() > Duration::from_secs(2) {
+                let _ = active.send_copy(ModeResponse::new(*seq, false, "no answer from the control loop within 2 s"));
+                false
+            } else {
+                true
+            }
+        });
+    }
+
+    /// Answers the requests this record settles.
+    pub fn on_record(&mut self, rec: &CycleRecord) {
+        self.pending.retain(|(seq, active, _)| {
+            if rec.command_seq == *seq
+                && let Some(r) = &rec.command_result
+            {
+                let _ = active.send_copy(response_for(*seq, r));
+                return false;
+            }
+            if rec.command_seq > *seq {
+                let _ = active.send_copy(ModeResponse::new(*seq, false, "superseded: a later command replaced it before the loop took it"));
+                return false;
+            }
+            true
+        });
+    }
+
+    /// Answers what is still pending (the run is ending).
+    pub fn close(&mut self) {
+        for (seq, active, _) in self.pending.drain(..) {
+            let _ = active.send_copy(ModeResponse::new(seq, false, "the daemon is stopping"));
+        }
+    }
+}
+
+fn clamp(v: [f64; 3], t: &Teleop) -> [f64; 3] {
+    std::array::from_fn(|k| v[k].clamp(-t.max_velocity[k], t.max_velocity[k]))
+}
+
+/// A request's values checked (every number finite), velocities clamped.
+fn validate(r: &ModeRequest, t: &Teleop) -> Result<Request, String> {
+    let v = r.values;
+    let names = ["first", "second", "third", "fourth"];
+    for (k, x) in v.iter().enumerate() {
+        if !x.is_finite() {
+            return Err(format!("the {} value ({x}) is not a finite number", names[k]));
+        }
+    }
+    let p = |k: usize| (r.present & (1 << k) != 0).then_some(v[k]);
+    Ok(match r.kind {
+        code::STAND => Request::Stand,
+        code::SIT => Request::Sit,
+        code::POSTURE => {
+            if r.present == 0 {
+                return Err("a posture needs at least one of height, roll, pitch, yaw".into());
+            }
+            Request::Posture(PostureRequest { height_m: p(0), roll_rad: p(1), pitch_rad: p(2), yaw_rad: p(3) })
+        }
+        code::WALK => Request::Walk { gait: if r.gait == 1 { Gait::Crawl } else { Gait::Trot }, velocity: clamp([v[0], v[1], v[2]], t) },
+        code::STOP => Request::Stop,
+        code::ESTOP => Request::Estop,
+        code::CLEAR => Request::Clear,
+        k => return Err(format!("unknown request kind {k}")),
+    })
+}
+
+fn meta_json(m: &LogMeta) -> serde_json::Value {
+    json!({
+        "config_text": m.config_text,
+        "urdf_text": m.urdf_text,
+        "joint_names": m.joint_names,
+        "rate_hz": m.rate_hz,
+        "source": m.source,
+        "period_s_bits": format!("{:016x}", m.period_s.to_bits()),
+        "imu_available": m.imu_available,
+    })
+}
+
+fn meta_from_json(v: &serde_json::Value) -> Option<LogMeta> {
+    let s = |k: &str| v[k].as_str().map(str::to_string);
+    let names: Vec<String> = v["joint_names"].as_array()?.iter().filter_map(|n| n.as_str().map(str::to_string)).collect();
+    Some(LogMeta {
+        config_text: s("config_text")?,
+        urdf_text: s("urdf_text")?,
+        joint_names: names.try_into().ok()?,
+        rate_hz: v["rate_hz"].as_f64()?,
+        source: s("source")?,
+        period_s: f64::from_bits(u64::from_str_radix(&s("period_s_bits")?, 16).ok()?),
+        imu_available: v["imu_available"].as_bool()?,
+    })
+}
+
+/// SIGINT or SIGTERM seen by a client.
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+extern "C" fn on_stop(_: libc::c_int) {
+    STOP.store(true, std::sync::atomic::Ordering::Relaxed);
+}
+fn catch_signals() {
+    // SAFETY: the handler only stores to an atomic.
+    unsafe {
+        libc::signal(libc::SIGINT, on_stop as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_stop as *const () as libc::sighandler_t);
+    }
+}
+
+/// `quadd log --out FILE`: the logger as its own process, subscribed to the state bus.
+pub fn run_logger(args: &IpcArgs, out: &std::path::Path, opts: LogOptions, duration_s: Option<f64>, wait_s: f64) -> Result<String, String> {
+    catch_signals();
+    let node = args.node("quadd-log")?;
+    let t0 = Instant::now();
+    // the daemon may still be starting: wait for its services
+    let (cycles, describe) = loop {
+        match (args.cycle_service(&node, false), args.describe_service(&node, false)) {
+            (Ok(c), Ok(d)) => break (c, d),
+            (Err(e), _) | (_, Err(e)) if t0.elapsed().as_secs_f64() >= wait_s || STOP.load(std::sync::atomic::Ordering::Relaxed) => return Err(format!("{e} (waited {wait_s} s)")),
+            _ => std::thread::sleep(Duration::from_millis(20)),
+        }
+    };
+    let sub = cycles.subscriber_builder().buffer_size(CYCLE_BUFFER).create().map_err(|e| format!("iceoryx2: cycle subscriber: {e:?}"))?;
+    let dsub = describe.subscriber_builder().create().map_err(|e| format!("iceoryx2: describe subscriber: {e:?}"))?;
+    let meta = loop {
+        if let Ok(Some(s)) = dsub.receive() {
+            let v: serde_json::Value = serde_json::from_slice(s.payload()).map_err(|e| format!("the daemon's description: {e}"))?;
+            break meta_from_json(&v).ok_or("the daemon's description lacks fields (a different quadd version?)")?;
+        }
+        if t0.elapsed().as_secs_f64() >= wait_s + 2.0 {
+            return Err(format!("instance `{}` did not describe itself within {} s", args.instance, wait_s + 2.0));
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let mut w = LogWriter::create(out, meta, opts).map_err(|e| e.to_string())?;
+    eprintln!("quadd log: recording instance `{}` into {}", args.instance, out.display());
+    let started = Instant::now();
+    let mut last_frame = Instant::now();
+    let mut frames = 0u64;
+    loop {
+        let mut any = false;
+        while let Ok(Some(s)) = sub.receive() {
+            w.cycle(&s).map_err(|e| e.to_string())?;
+            frames += 1;
+            any = true;
+        }
+        if any {
+            last_frame = Instant::now();
+        } else {
+            w.flush().map_err(|e| e.to_string())?;
+            // the daemon gone: no publisher and nothing for a second
+            if last_frame.elapsed() > Duration::from_secs(1) && cycles.dynamic_config().number_of_publishers() == 0 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        if STOP.load(std::sync::atomic::Ordering::Relaxed) || duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d) {
+            break;
+        }
+    }
+    let stats = w.finish().map_err(|e| e.to_string())?;
+    Ok(format!("quadd log: {} cycles in {} file(s), {} missed (the subscriber fell behind), {} bytes; frames received {frames}", stats.cycles, stats.files.len(), stats.missed, stats.bytes))
+}
+
+#[derive(Subcommand, Debug)]
+pub enum CtlCommand {
+    /// Home if needed and stand up.
+    Stand,
+    /// Sit down, then stop the servos.
+    Sit,
+    /// Walk with a gait at a held velocity (until `stop`): GAIT trot|crawl, VX VY (m/s), WZ (rad/s).
+    Walk {
+        gait: String,
+        #[arg(allow_hyphen_values = true)]
+        vx: f64,
+        #[arg(allow_hyphen_values = true)]
+        vy: f64,
+        #[arg(allow_hyphen_values = true)]
+        wz: f64,
+    },
+    /// Stream a velocity for a while (stale when it ends: walking stops).
+    Drive {
+        #[arg(allow_hyphen_values = true)]
+        vx: f64,
+        #[arg(allow_hyphen_values = true)]
+        vy: f64,
+        #[arg(allow_hyphen_values = true)]
+        wz: f64,
+        /// How long to stream, s.
+        #[arg(long, default_value_t = 1.0)]
+        seconds: f64,
+        /// Samples per second.
+        #[arg(long, default_value_t = 50.0)]
+        rate: f64,
+        #[arg(long, default_value = "trot")]
+        gait: String,
+    },
+    /// End walking and stand.
+    Stop,
+    /// Change the posture: any of height (m), roll, pitch, yaw (rad).
+    Posture {
+        #[arg(long, allow_hyphen_values = true)]
+        height: Option<f64>,
+        #[arg(long, allow_hyphen_values = true)]
+        roll: Option<f64>,
+        #[arg(long, allow_hyphen_values = true)]
+        pitch: Option<f64>,
+        #[arg(long, allow_hyphen_values = true)]
+        yaw: Option<f64>,
+    },
+    /// Emergency stop: damping at once, latched until `clear`.
+    Estop,
+    /// Leave fault or e-stop for idle.
+    Clear,
+}
+
+fn gait_code(g: &str) -> Result<u8, String> {
+    match g {
+        "trot" => Ok(0),
+        "crawl" => Ok(1),
+        _ => Err(format!("gait `{g}`: trot or crawl")),
+    }
+}
+
+/// `quadd ctl …`: one request, the daemon's answer printed; exit status 1 when refused.
+pub fn run_ctl(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result<(String, bool), String> {
+    let node = args.node("quadd-ctl")?;
+    if let CtlCommand::Drive { vx, vy, wz, seconds, rate, gait } = cmd {
+        let v = [*vx, *vy, *wz];
+        if v.iter().any(|x| !x.is_finite()) || !(seconds.is_finite() && *seconds > 0.0 && *seconds <= 3600.0) || !(rate.is_finite() && *rate >= 1.0 && *rate <= 1000.0) {
+            return Err("drive: VX VY WZ must be finite, --seconds in (0, 3600], --rate in [1, 1000]".into());
+        }
+        let gait = gait_code(gait)?;
+        // the daemon must be there (its mode service says so)
+        args.mode_service(&node, false)?;
+        let svc = args.drive_service(&node)?;
+        let publisher = svc.publisher_builder().create().map_err(|e| format!("iceoryx2: drive publisher: {e:?}"))?;
+        catch_signals();
+        let t0 = Instant::now();
+        let mut n = 0u64;
+        while t0.elapsed().as_secs_f64() < *seconds && !STOP.load(std::sync::atomic::Ordering::Relaxed) {
+            let d = DriveCommand { stamp_ns: now_ns(), velocity: v, gait, _pad: [0; 7] };
+            publisher.send_copy(d).map_err(|e| format!("iceoryx2: {e:?}"))?;
+            n += 1;
+            std::thread::sleep(Duration::from_secs_f64(1.0 / rate));
+        }
+        return Ok((format!("streamed {n} velocity samples over {:.2} s; the stream is now stale: the daemon stops walking", t0.elapsed().as_secs_f64()), true));
+    }
+    let mut r = ModeRequest::default();
+    match cmd {
+        CtlCommand::Stand => r.kind = code::STAND,
+        CtlCommand::Sit => r.kind = code::SIT,
+        CtlCommand::Stop => r.kind = code::STOP,
+        CtlCommand::Estop => r.kind = code::ESTOP,
+        CtlCommand::Clear => r.kind = code::CLEAR,
+        CtlCommand::Walk { gait, vx, vy, wz } => {
+            r.kind = code::WALK;
+            r.gait = gait_code(gait)?;
+            r.values = [*vx, *vy, *wz, 0.0];
+        }
+        CtlCommand::Posture { height, roll, pitch, yaw } => {
+            r.kind = code::POSTURE;
+            for (k, v) in [height, roll, pitch, yaw].into_iter().enumerate() {
+                if let Some(x) = v {
+                    r.values[k] = *x;
+                    r.present |= 1 << k;
+                }
+            }
+        }
+        CtlCommand::Drive { .. } => unreachable!("handled above"),
+    }
+    let svc = args.mode_service(&node, false)?;
+    let client = svc.client_builder().create().map_err(|e| format!("iceoryx2: client: {e:?}"))?;
+    let pending = client.send_copy(r).map_err(|e| format!("iceoryx2: sending the request: {e:?}"))?;
+    let t0 = Instant::now();
+    loop {
+        if let Ok(Some(resp)) = pending.receive() {
+            let ok = resp.accepted == 1;
+            let text = if json_out { json!({"accepted": ok, "seq": resp.seq, "answer": resp.text()}).to_string() } else { resp.text().to_string() };
+            return Ok((text, ok));
+        }
+        if t0.elapsed() > Duration::from_secs(5) {
+            return Err(format!("no answer from instance `{}` within 5 s", args.instance));
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}

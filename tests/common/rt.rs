@@ -1,0 +1,65 @@
+//! Shared by the real-time tests: a configuration that tolerates this VM's
+//! stalls, and unique iceoryx2 instance names.
+//!
+//! On this 2-core VM the hypervisor steals whole vCPU slices (tens of ms at
+//! a time, see BENCHMARKS.md), and then the simulator's thread — the servos —
+//! misses replies no real servo would miss. The shipped rules (3 missed
+//! replies, 10 overruns in a row) are right for the robot; the real-time
+//! tests, which check the loop's mechanics, run on a copy of the shipped
+//! configuration that allows 40 of each (100 ms at 400 Hz, still inside the
+//! servos' 0.1 s watchdog). Nothing else differs.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU32, Ordering};
+
+pub const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+
+pub fn vm_tolerant_config() -> PathBuf {
+    static P: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    P.get_or_init(make_config).clone()
+}
+
+fn make_config() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("quadd-rt-config-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    let p = d.join("quad_v2.toml");
+    if !p.exists() {
+        let text = std::fs::read_to_string(Path::new(ROOT).join("config/quad_v2.toml")).unwrap();
+        let mut n = 0;
+        let out: Vec<String> = text
+            .lines()
+            .map(|l| {
+                if l.starts_with("missed_replies =") {
+                    n += 1;
+                    "missed_replies = 40".to_string()
+                } else if l.starts_with("max_overrun_streak =") {
+                    n += 1;
+                    "max_overrun_streak = 40".to_string()
+                } else {
+                    l.to_string()
+                }
+            })
+            .collect();
+        assert_eq!(n, 2, "the shipped configuration's safety keys moved");
+        std::fs::copy(Path::new(ROOT).join("config/quad_v2.urdf"), d.join("quad_v2.urdf")).unwrap();
+        let tmp = d.join("quad_v2.toml.tmp");
+        std::fs::write(&tmp, out.join("\n") + "\n").unwrap();
+        std::fs::rename(tmp, &p).unwrap();
+    }
+    p
+}
+
+/// A fresh iceoryx2 instance name: parallel tests never share services.
+pub fn instance() -> String {
+    static N: AtomicU32 = AtomicU32::new(0);
+    format!("test{}x{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
+}
+
+/// One real-time daemon at a time in a test binary: each has two SCHED_FIFO
+/// threads, and several on two cores starve each other's simulator.
+pub fn rt_lock() -> std::sync::MutexGuard<'static, ()> {
+    static L: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    L.lock().unwrap_or_else(|e| e.into_inner())
+}

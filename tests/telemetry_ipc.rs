@@ -1,0 +1,261 @@
+//! The state bus and the command channel between processes (iceoryx2): the
+//! daemon in real-time simulation, `quadd log --out` as its own process,
+//! `quadd ctl` sending commands and printing the daemon's answers. What the
+//! commands did is read back from the log: the cycle's own inputs.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use quad_telemetry::CycleFrame;
+use quad_telemetry::frame::{request, state_of};
+use quad_telemetry::log::CYCLE_TOPIC;
+use serde_json::Value;
+
+#[path = "common/rt.rs"]
+mod common;
+use common::{ROOT, instance, rt_lock, vm_tolerant_config};
+
+fn dir() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("quadd-ipc-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn quadd(inst: &str) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_quadd"));
+    c.current_dir(ROOT).env("QUAD_INSTANCE", inst);
+    c
+}
+
+fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: a valid timespec.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// A daemon on the simulated robot in real time, waiting for commands for `seconds`.
+fn daemon(inst: &str, seconds: f64, summary: &Path) -> Child {
+    let sc = dir().join(format!("{inst}.toml"));
+    std::fs::write(&sc, format!("duration = {seconds}\n")).unwrap();
+    let mut c = quadd(inst)
+        .args(["run", "--sim", "--quiet", "--config"])
+        .arg(vm_tolerant_config())
+        .arg("--scenario")
+        .arg(&sc)
+        .arg("--summary-json")
+        .arg(summary)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // ready once it answers
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(20) {
+        let o = quadd(inst).args(["ctl", "clear"]).output().unwrap();
+        if String::from_utf8_lossy(&o.stdout).contains("not allowed") {
+            return c;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let _ = c.kill();
+    let _ = c.wait();
+    panic!("the daemon `{inst}` never answered");
+}
+
+fn logger(inst: &str, out: &Path) -> Child {
+    quadd(inst).args(["log", "--out"]).arg(out).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
+}
+
+fn ctl(inst: &str, args: &[&str]) -> (bool, String) {
+    let o = quadd(inst).arg("ctl").args(args).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(!err.contains("panicked"), "{err}");
+    (o.status.success(), String::from_utf8_lossy(&o.stdout).trim().to_string() + &err)
+}
+
+fn signal(c: &Child, sig: libc::c_int) {
+    // SAFETY: a child we spawned.
+    unsafe { libc::kill(c.id() as libc::pid_t, sig) };
+}
+
+fn wait_with_timeout(c: &mut Child, s: u64) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = c.try_wait().unwrap() {
+            return st;
+        }
+        if t0.elapsed() > Duration::from_secs(s) {
+            let _ = c.kill();
+            panic!("a child did not end within {s} s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn frames(log: &Path) -> Vec<CycleFrame> {
+    let mut v = Vec::new();
+    let _ = quad_telemetry::log::read(log, |m| {
+        if m.topic == CYCLE_TOPIC {
+            v.push(CycleFrame::from_bytes(m.data).unwrap());
+        }
+        Ok(())
+    })
+    .unwrap();
+    v
+}
+
+fn summary(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+#[test]
+fn commands_reach_the_cycle_validated_clamped_acknowledged_and_logged() {
+    let _rt = rt_lock();
+    let inst = instance();
+    let d = dir();
+    let (sum, log) = (d.join("cmd.json"), d.join("cmd.mcap"));
+    let mut dm = daemon(&inst, 14.0, &sum);
+    let mut lg = logger(&inst, &log);
+    std::thread::sleep(Duration::from_millis(500));
+    let (ok, text) = ctl(&inst, &["stand"]);
+    assert!(ok && text.starts_with("accepted"), "{text}");
+    // refused before the controller: not a number
+    let (ok, text) = ctl(&inst, &["posture", "--height", "nan"]);
+    assert!(!ok && text.contains("not a finite number"), "{text}");
+    // refused by the controller, with its reason
+    let (ok, text) = ctl(&inst, &["walk", "trot", "0.9", "0", "0"]);
+    assert!(!ok && text.contains("not implemented"), "{text}");
+    // a velocity stream beyond the bounds: clamped, then stale → stop
+    let (ok, text) = ctl(&inst, &["drive", "0.9", "-0.1", "3.0", "--seconds", "0.4"]);
+    assert!(ok, "{text}");
+    std::thread::sleep(Duration::from_millis(800));
+    // the e-stop wins and latches; clear leaves it
+    let (ok, text) = ctl(&inst, &["estop"]);
+    assert!(ok && text.contains("e-stop"), "{text}");
+    std::thread::sleep(Duration::from_millis(300));
+    let (ok, text) = ctl(&inst, &["stand"]);
+    assert!(!ok && text.contains("estop"), "stand is refused while e-stopped: {text}");
+    let (ok, text) = ctl(&inst, &["clear"]);
+    assert!(ok, "{text}");
+    signal(&dm, libc::SIGTERM);
+    assert!(wait_with_timeout(&mut dm, 30).success());
+    // the logger ends by itself when the daemon is gone
+    let st = wait_with_timeout(&mut lg, 15);
+    assert!(st.success());
+    let s = summary(&sum);
+    assert!(s["ipc"]["requests"].as_u64().unwrap() >= 6, "{}", s["ipc"]);
+
+    let f = frames(&log);
+    assert!(f.len() > 500, "{} frames", f.len());
+    // every operator command the cycle saw, in order (the inputs of the log)
+    let mut cmds: Vec<(u32, u8, [f64; 4], u64)> = Vec::new();
+    for fr in &f {
+        let c = fr.input.command;
+        if cmds.last().is_none_or(|l| l.0 != c.seq) && c.seq != 0 {
+            cmds.push((c.seq, c.request, c.values, fr.input.time_ns));
+        }
+    }
+    let kinds: Vec<u8> = cmds.iter().map(|c| c.1).collect();
+    // (the readiness probes' `clear`s come first)
+    let stand = kinds.iter().position(|&k| k == request::STAND).expect("stand reached the cycle");
+    assert!(kinds[..stand].iter().all(|&k| k == request::CLEAR) && kinds[stand + 1] == request::WALK, "{kinds:?}");
+    let walks: Vec<_> = cmds.iter().filter(|c| c.1 == request::WALK).collect();
+    assert!(walks.len() >= 2, "the stream's samples reached the cycle: {kinds:?}");
+    // the refused `walk trot 0.9 0 0` (clamped too) and the stream, all within teleop.max_velocity [0.5, 0.25, 1.0]
+    assert_eq!(&walks[0].2[..3], &[0.5, 0.0, 0.0]);
+    for w in &walks[1..] {
+        assert_eq!(&w.2[..3], &[0.5, -0.1, 1.0]);
+    }
+    // after the stream's last sample, a stop within the stream timeout (0.3 s) and a few cycles
+    let last_walk = walks.last().unwrap();
+    let stop = cmds.iter().find(|c| c.0 > last_walk.0 && c.1 == request::STOP).expect("a stale stream stops walking");
+    let gap = (stop.3 - last_walk.3) as f64 * 1e-9;
+    assert!((0.25..0.5).contains(&gap), "stop {gap:.3} s after the last sample");
+    assert!(kinds.contains(&request::ESTOP) && kinds.last() == Some(&request::CLEAR), "{kinds:?}");
+    let states: Vec<&str> = f.iter().map(|fr| state_of(fr.output.record.state).unwrap().name()).collect();
+    assert!(states.contains(&"estop") && states.last() == Some(&"idle"), "e-stop latched, then cleared to idle");
+}
+
+#[test]
+fn a_stopped_subscriber_never_blocks_the_loop_and_counts_what_it_missed() {
+    let _rt = rt_lock();
+    let inst = instance();
+    let d = dir();
+    let (sum, log) = (d.join("stop.json"), d.join("stop.mcap"));
+    let mut dm = daemon(&inst, 8.0, &sum);
+    let lg = logger(&inst, &log);
+    std::thread::sleep(Duration::from_millis(800));
+    // the logger frozen for 3.5 s: its buffer (1024 frames) overflows
+    signal(&lg, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(3500));
+    signal(&lg, libc::SIGCONT);
+    assert!(wait_with_timeout(&mut dm, 30).success());
+    let out = lg.wait_with_output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    let s = summary(&sum);
+    assert_eq!(s["ipc"]["publish_failures"], 0, "{}", s["ipc"]);
+    assert_eq!(s["ipc"]["published"], s["loop"]["cycles"], "every cycle published");
+    assert!(s["faults"].as_array().unwrap().is_empty(), "the loop kept its period: {}", s["faults"]);
+    // the logger says how many it missed, and the log's gap shows the same
+    let missed: u64 = text.split(", ").find_map(|p| p.strip_suffix(" missed (the subscriber fell behind)")).and_then(|n| n.parse().ok()).unwrap_or_else(|| panic!("{text}"));
+    assert!(missed > 200, "{text}");
+    let o = quadd(&inst).args(["log", "info", "--json"]).arg(&log).output().unwrap();
+    let info: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(info["dropped_cycles"].as_u64(), Some(missed), "{}", info["gaps"]);
+}
+
+#[test]
+fn logger_killed_with_sigkill_loses_at_most_100_ms() {
+    let _rt = rt_lock();
+    let inst = instance();
+    let d = dir();
+    let (sum, log) = (d.join("kill.json"), d.join("kill.mcap"));
+    let mut dm = daemon(&inst, 6.0, &sum);
+    let mut lg = logger(&inst, &log);
+    std::thread::sleep(Duration::from_millis(2500));
+    let killed_at = monotonic_ns();
+    signal(&lg, libc::SIGKILL);
+    let _ = lg.wait();
+    let f = frames(&log);
+    let last = f.last().expect("frames before the kill").input.time_ns;
+    let lost_s = killed_at.saturating_sub(last) as f64 * 1e-9;
+    assert!(lost_s <= 0.1, "the log ends {lost_s:.3} s before the kill");
+    let (ok, v) = {
+        let o = quadd(&inst).args(["log", "info", "--json"]).arg(&log).output().unwrap();
+        (o.status.success(), serde_json::from_slice::<Value>(&o.stdout).unwrap())
+    };
+    assert!(!ok && v["complete"] == false && v["damage"].as_str().unwrap().starts_with("at byte"), "{v}");
+    assert_eq!(v["dropped_cycles"], 0);
+    assert!(wait_with_timeout(&mut dm, 30).success());
+}
+
+#[test]
+fn a_daemon_killed_with_sigkill_does_not_block_the_next_start() {
+    let _rt = rt_lock();
+    let inst = instance();
+    let d = dir();
+    let mut first = daemon(&inst, 30.0, &d.join("k1.json"));
+    signal(&first, libc::SIGKILL);
+    let _ = first.wait();
+    // same instance again: the dead node's publisher and server are cleaned up
+    let sum = d.join("k2.json");
+    let mut second = daemon(&inst, 3.0, &sum);
+    let log = d.join("k2.mcap");
+    let mut lg = logger(&inst, &log);
+    assert!(wait_with_timeout(&mut second, 30).success());
+    assert!(wait_with_timeout(&mut lg, 15).success());
+    let s = summary(&sum);
+    assert_eq!(s["ipc"]["available"], true, "{}", s["ipc"]);
+    assert!(s["ipc"]["published"].as_u64().unwrap() > 100);
+    assert!(!frames(&log).is_empty());
+}
+
+#[test]
+fn ctl_without_a_daemon_says_so() {
+    let (ok, text) = ctl(&instance(), &["stand"]);
+    assert!(!ok && text.contains("no quadd instance"), "{text}");
+    let (ok, text) = ctl("bad/name", &["stand"]);
+    assert!(!ok && text.contains("--instance"), "{text}");
+}
