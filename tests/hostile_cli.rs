@@ -158,7 +158,8 @@ fn bus_sim_and_run() {
     cases.push((v(&["run", "--sim", "--rate", "1e9"]), 1, "--rate"));
     cases.push((v(&["run", "--sim", "--rate", "nan"]), 1, "--rate"));
     cases.push((v(&["run", "--sim", "--rate", "5000"]), 1, "Hz"));
-    cases.push((v(&["run", "--fdcanusb", "/nonexistent/a"]), 1, "--scenario"));
+    // no scenario on hardware: it would wait for IPC commands, but the device is checked first
+    cases.push((v(&["run", "--fdcanusb", "/nonexistent/a"]), 1, "--fdcanusb"));
     cases.push((v(&["run", "--fdcanusb", "/nonexistent/a", "--scenario", &scen("hw.toml", "duration = 2.0\n")]), 1, "--fdcanusb"));
     cases.push((v(&["run", "--socketcan", "can0", "--lockstep"]), 2, "--lockstep"));
     cases.push((v(&["run", "--rt-priority", "0"]), 2, "--rt-priority"));

@@ -239,6 +239,17 @@ fn truncated_and_bit_flipped_logs_get_clear_errors() {
     let damage = v["damage"].as_str().unwrap_or_else(|| panic!("{v}\n{err}"));
     assert!(damage.starts_with("at byte ") && (damage.contains("CRC") || damage.contains("crc") || damage.contains("damaged") || damage.contains("not MCAP")), "{damage}");
 
+    // a byte of the summary section (indexes, statistics) changed: its CRC catches it, every cycle still reads
+    let summary_start = u64::from_le_bytes(bytes[bytes.len() - 28..bytes.len() - 20].try_into().unwrap()) as usize;
+    let mut b = bytes.clone();
+    b[summary_start + 30] ^= 0x01;
+    let changed = d.join("summary.mcap");
+    std::fs::write(&changed, &b).unwrap();
+    let (ok, v, err) = json_of(quadd().args(["log", "info", "--json"]).arg(&changed));
+    assert!(!ok && v["complete"] == false, "{v}\n{err}");
+    assert!(v["damage"].as_str().unwrap().contains("summary"), "{}", v["damage"]);
+    assert_eq!(v["cycles"], r.summary["loop"]["cycles"], "the data section is intact");
+
     // not a log at all, and an empty file
     for (name, content) in [("foreign.mcap", b"PK\x03\x04 not an mcap file at all".to_vec()), ("empty.mcap", Vec::new())] {
         let p = d.join(name);
@@ -265,4 +276,47 @@ fn a_log_of_another_format_version_is_refused_by_name() {
         let e = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && e.contains("format version 0") && e.contains("reads version 1"), "{args:?}: {e}");
     }
+}
+
+#[test]
+fn export_gives_one_csv_row_per_cycle() {
+    let r = recorded();
+    let out = dir().join("cycles.csv");
+    let o = quadd().args(["log", "export"]).arg(&r.log).args(["--csv", "--out"]).arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&out).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(&head[..4], &["cycle", "time_s", "state", "step"]);
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len() as u64, r.summary["loop"]["cycles"].as_u64().unwrap());
+    assert!(rows.iter().all(|c| c.len() == head.len()), "every row has every column");
+    assert_eq!(rows[0][0], "1");
+    // the states column matches the run's transitions
+    assert!(rows.iter().any(|c| c[2] == "standing") && rows.last().unwrap()[2] == "idle");
+}
+
+#[test]
+fn rotated_logs_are_each_self_describing_and_together_hold_every_cycle() {
+    let d = dir();
+    let (sc, log, sum) = (d.join("rot.toml"), d.join("rot.mcap"), d.join("rot.json"));
+    std::fs::write(&sc, "duration = 7.0\n[[at]]\nt = 0.5\ndo = \"stand\"\n").unwrap();
+    let o = quadd().args(["run", "--sim", "--lockstep", "--quiet", "--scenario"]).arg(&sc).arg("--log").arg(&log).args(["--log-rotate-s", "2"]).arg("--summary-json").arg(&sum).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let files = [log.clone(), d.join("rot.1.mcap"), d.join("rot.2.mcap"), d.join("rot.3.mcap")];
+    let mut total = 0;
+    let mut next_cycle = 1;
+    for f in &files {
+        let (ok, v, err) = json_of(quadd().args(["log", "info", "--json"]).arg(f));
+        assert!(ok && v["complete"] == true, "{}: {v}\n{err}", f.display());
+        assert_eq!(v["first_cycle"], next_cycle, "{}: continues where the last file ended", f.display());
+        assert_eq!(v["metadata"]["format"], "quad-log");
+        assert_eq!(v["attachments"].as_array().unwrap().len(), 2);
+        next_cycle = v["last_cycle"].as_u64().unwrap() + 1;
+        total += v["cycles"].as_u64().unwrap();
+    }
+    assert!(!d.join("rot.4.mcap").exists());
+    let s: Value = serde_json::from_str(&std::fs::read_to_string(&sum).unwrap()).unwrap();
+    assert_eq!(Some(total), s["loop"]["cycles"].as_u64(), "every cycle in one of the files");
+    assert_eq!(s["log"]["files"].as_array().unwrap().len(), 4, "{}", s["log"]);
 }

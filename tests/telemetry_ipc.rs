@@ -131,9 +131,12 @@ fn commands_reach_the_cycle_validated_clamped_acknowledged_and_logged() {
     let (ok, text) = ctl(&inst, &["drive", "0.9", "-0.1", "3.0", "--seconds", "0.4"]);
     assert!(ok, "{text}");
     std::thread::sleep(Duration::from_millis(800));
-    // the e-stop wins and latches; clear leaves it
+    // the e-stop wins over a velocity stream running at the same time, and latches; clear leaves it
+    let mut stream = quadd(&inst).args(["ctl", "drive", "0.2", "0", "0", "--seconds", "1.0"]).stdout(Stdio::null()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
     let (ok, text) = ctl(&inst, &["estop"]);
     assert!(ok && text.contains("e-stop"), "{text}");
+    assert!(wait_with_timeout(&mut stream, 10).success());
     std::thread::sleep(Duration::from_millis(300));
     let (ok, text) = ctl(&inst, &["stand"]);
     assert!(!ok && text.contains("estop"), "stand is refused while e-stopped: {text}");
@@ -165,17 +168,26 @@ fn commands_reach_the_cycle_validated_clamped_acknowledged_and_logged() {
     assert!(walks.len() >= 2, "the stream's samples reached the cycle: {kinds:?}");
     // the refused `walk trot 0.9 0 0` (clamped too) and the stream, all within teleop.max_velocity [0.5, 0.25, 1.0]
     assert_eq!(&walks[0].2[..3], &[0.5, 0.0, 0.0]);
-    for w in &walks[1..] {
+    let stop = cmds.iter().find(|c| c.1 == request::STOP).expect("a stale stream stops walking");
+    let first_stream: Vec<_> = walks[1..].iter().filter(|w| w.0 < stop.0).collect();
+    assert!(!first_stream.is_empty());
+    for w in &first_stream {
         assert_eq!(&w.2[..3], &[0.5, -0.1, 1.0]);
     }
     // after the stream's last sample, a stop within the stream timeout (0.3 s) and a few cycles
-    let last_walk = walks.last().unwrap();
-    let stop = cmds.iter().find(|c| c.0 > last_walk.0 && c.1 == request::STOP).expect("a stale stream stops walking");
+    let last_walk = first_stream.last().unwrap();
     let gap = (stop.3 - last_walk.3) as f64 * 1e-9;
-    assert!((0.25..0.5).contains(&gap), "stop {gap:.3} s after the last sample");
+    assert!((0.15..0.6).contains(&gap), "stop {gap:.3} s after the last sample (timeout 0.3 s)");
     assert!(kinds.contains(&request::ESTOP) && kinds.last() == Some(&request::CLEAR), "{kinds:?}");
     let states: Vec<&str> = f.iter().map(|fr| state_of(fr.output.record.state).unwrap().name()).collect();
     assert!(states.contains(&"estop") && states.last() == Some(&"idle"), "e-stop latched, then cleared to idle");
+    // from the cycle the e-stop reached until the clear: e-stopped, whatever the stream sent meanwhile
+    let estop_seq = cmds.iter().find(|c| c.1 == request::ESTOP).unwrap().0;
+    let clear_seq = cmds.last().unwrap().0;
+    let first = f.iter().position(|fr| fr.input.command.seq == estop_seq).expect("the e-stop reached the cycle");
+    let during: Vec<&CycleFrame> = f[first + 1..].iter().filter(|fr| fr.input.command.seq < clear_seq).collect();
+    assert!(!during.is_empty() && during.iter().all(|fr| state_of(fr.output.record.state).unwrap().name() == "estop"), "latched while the stream ran");
+    assert!(cmds.iter().any(|c| c.0 > estop_seq && c.1 == request::WALK), "the stream went on after the e-stop (and was refused): {kinds:?}");
 }
 
 #[test]

@@ -16,9 +16,12 @@ pub fn service(instance: &str, what: &str) -> String {
 }
 
 /// How many cycle frames a subscriber's buffer holds before the oldest go
-/// (safe overflow: the publisher never waits). At 1 kHz, a second.
-pub const CYCLE_BUFFER: usize = 1024;
-pub const MAX_SUBSCRIBERS: usize = 8;
+/// (safe overflow: the publisher never waits). At 1 kHz, half a second. The
+/// publisher's shared memory holds every subscriber's buffer (4 × 512 × 4 kB
+/// ≈ 8.6 MB), locked with the daemon's `mlockall`: the daemon's memlock limit
+/// must allow it (root, or `LimitMEMLOCK=infinity` under systemd).
+pub const CYCLE_BUFFER: usize = 512;
+pub const MAX_SUBSCRIBERS: usize = 4;
 
 /// A velocity stream's sample: the sender's CLOCK_MONOTONIC time (same host:
 /// shared memory), the chassis-frame velocity, the gait.

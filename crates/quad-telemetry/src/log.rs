@@ -15,6 +15,8 @@
 //!   foot forces, loop timing.
 //! - `/events` — `foxglove.Log`: state changes, faults, refusals, warnings.
 //! - `/operator` — JSON, each new operator command.
+//! - `/robot_description` — the URDF once per file (`std_msgs/String`-shaped JSON),
+//!   for the 3D panel's URDF layer.
 //!
 //! The view channels (all but `/quad/cycle` and `/events`) are decimated to
 //! `view_hz`; the cycle channel never is. The configuration and the URDF are
@@ -43,7 +45,7 @@ pub const CYCLE_ENCODING: &str = "quad.cycle-frame";
 /// The attachments' names.
 pub const CONFIG_ATTACHMENT: &str = "config/quad_v2.toml";
 pub const URDF_ATTACHMENT: &str = "config/robot.urdf";
-/// Largest record the reader accepts (a chunk is far smaller).
+/// Largest record (and decompressed chunk) the reader accepts; the writer's chunks are ~1 MiB.
 const MAX_RECORD: u64 = 256 << 20;
 
 #[derive(Debug, thiserror::Error)]
@@ -118,6 +120,7 @@ struct Channels {
     telemetry: u16,
     events: u16,
     operator: u16,
+    robot_description: u16,
 }
 
 struct Open {
@@ -229,6 +232,10 @@ impl LogWriter {
             telemetry: w.add_channel(0, "/quad/telemetry", "json", &none).map_err(me)?,
             events: w.add_channel(lg, "/events", &pe, &none).map_err(me)?,
             operator: w.add_channel(0, "/operator", "json", &none).map_err(me)?,
+            robot_description: {
+                let s = w.add_schema("std_msgs/String", "jsonschema", br#"{"type":"object","properties":{"data":{"type":"string"}}}"#).map_err(me)?;
+                w.add_channel(s, "/robot_description", "json", &none).map_err(me)?
+            },
         };
         self.stats.files.push(path.clone());
         self.open = Some(Open { w, ch, path, first_ns: None, bytes });
@@ -238,7 +245,9 @@ impl LogWriter {
 
     fn write(&mut self, channel: impl Fn(&Channels) -> u16, t_ns: u64, data: &[u8]) -> Result<(), LogError> {
         self.seq = self.seq.wrapping_add(1);
-        let o = self.open.as_mut().expect("a file is open while writing");
+        let Some(o) = self.open.as_mut() else {
+            return Err(LogError::Format { file: self.base.clone(), what: "no log file is open (an earlier rotation failed)".into() });
+        };
         let header = mcap::records::MessageHeader { channel_id: channel(&o.ch), sequence: self.seq, log_time: t_ns, publish_time: t_ns };
         let r = o.w.write_to_known_channel(&header, data);
         r.map_err(|e| self.mcap_err(e))
@@ -271,11 +280,16 @@ impl LogWriter {
                 self.rotate()?;
             }
         }
-        if let Some(o) = self.open.as_mut() {
-            o.first_ns.get_or_insert(t);
+        if let Some(o) = self.open.as_mut()
+            && o.first_ns.is_none()
+        {
+            o.first_ns = Some(t);
+            // the URDF on a topic too, for the 3D panel's URDF layer (topic source)
+            let j = json!({ "data": self.meta.urdf_text }).to_string();
+            self.write(|c| c.robot_description, t, j.as_bytes())?;
         }
         if let Some(prev) = &self.last
-            && f.cycle > prev.cycle + 1
+            && f.cycle > prev.cycle.saturating_add(1)
         {
             self.stats.missed += f.cycle - prev.cycle - 1;
         }
@@ -287,10 +301,13 @@ impl LogWriter {
             self.view(f)?;
         }
         self.last = Some(*f);
-        if self.last_flush.elapsed().as_secs_f64() >= self.opts.flush_every_s {
-            self.flush()?;
-        }
-        Ok(())
+        self.flush_if_due()
+    }
+
+    /// Flushes when `flush_every_s` has passed since the last flush (an idle
+    /// logger calls this; a chunk per poll would bloat the file and the index).
+    pub fn flush_if_due(&mut self) -> Result<(), LogError> {
+        if self.last_flush.elapsed().as_secs_f64() >= self.opts.flush_every_s { self.flush() } else { Ok(()) }
     }
 
     /// Closes the open chunk and hands it to the kernel (a killed process loses nothing before this).
@@ -541,19 +558,28 @@ pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -
     let mut in_data = true;
     let mut body = Vec::new();
     let mut checked_format = false;
+    let mut summary_hasher = crc32fast::Hasher::new();
+    let mut footer = false;
     let damage = |offset: u64, what: String| Some(Damage { offset, what });
     loop {
         let mut head = [0u8; 9];
         match read_full(&mut r, &mut head) {
             Ok(0) => {
-                report.damage = damage(offset, "the file ends without its data-end record and footer (a writer that did not finish: killed, or still writing)".into());
+                let what = if in_data {
+                    "the file ends without its data-end record and summary (a writer that did not finish: killed, or still writing)"
+                } else {
+                    "the file ends without its footer and closing magic (cut short)"
+                };
+                report.damage = damage(offset, what.into());
                 break;
             }
             Ok(9) => {}
             Ok(8) if !in_data => {
                 // the closing magic is 8 bytes
-                if &head[..8] == MAGIC {
+                if &head[..8] == MAGIC && footer {
                     report.complete = true;
+                } else if !footer {
+                    report.damage = damage(offset, "the file ends without its footer".into());
                 } else {
                     report.damage = damage(offset, "the file does not end with the MCAP magic".into());
                 }
@@ -582,6 +608,31 @@ pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -
         if in_data && opcode != 0x0F {
             hasher.update(&head);
             hasher.update(&body);
+        }
+        if !in_data {
+            // the summary section's CRC runs up to the footer's summary_crc field
+            if opcode == 0x02 && body.len() >= 20 {
+                summary_hasher.update(&head);
+                summary_hasher.update(&body[..16]);
+                let saved = u32::from_le_bytes(body[16..20].try_into().expect("4 bytes"));
+                let crc = std::mem::replace(&mut summary_hasher, crc32fast::Hasher::new()).finalize();
+                if saved != 0 && saved != crc {
+                    report.damage = damage(record_offset, format!("the summary section's CRC is {crc:#010x}, the footer says {saved:#010x} (its indexes or statistics were changed)"));
+                    break;
+                }
+                footer = true;
+            } else {
+                summary_hasher.update(&head);
+                summary_hasher.update(&body);
+            }
+            // the summary repeats what the data section said (schemas, channels, indexes,
+            // statistics): the reader needs none of it, only its CRC
+            continue;
+        }
+        // mcap's parser slices an attachment's body by its own lengths: check them first
+        if opcode == 0x09 && !attachment_fits(&body) {
+            report.damage = damage(record_offset, "an attachment's lengths exceed its record (corrupted)".into());
+            break;
         }
         let rec = match mcap::parse_record(opcode, &body) {
             Ok(rec) => rec,
@@ -618,16 +669,28 @@ pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -
                 stop = deliver(&channels, header.channel_id, header.log_time, &data, checked_format, &mut report, &mut each).err();
             }
             Record::Chunk { header, data } => {
-                let reader = match mcap::read::ChunkReader::new(header, &data) {
-                    Ok(c) => c,
-                    Err(e) => {
-                        report.damage = damage(record_offset, format!("a chunk cannot be read: {e}"));
+                // decompress and check the CRC before a single message is handed on
+                let raw = match verified_chunk(&header, &data) {
+                    Ok(r) => r,
+                    Err(what) => {
+                        report.damage = damage(record_offset, what);
                         break;
                     }
                 };
+                let mut p = 0usize;
                 let mut bad = None;
-                for rec in reader {
-                    match rec {
+                while p < raw.len() {
+                    let Some(head) = raw.get(p..p + 9) else {
+                        bad = Some("a record inside a chunk is cut short (damaged chunk)".to_string());
+                        break;
+                    };
+                    let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
+                    let Some(inner) = usize::try_from(len).ok().and_then(|l| raw.get(p + 9..(p + 9).checked_add(l)?)) else {
+                        bad = Some(format!("a record inside a chunk claims {len} bytes, more than the chunk holds (damaged chunk)"));
+                        break;
+                    };
+                    p += 9 + inner.len();
+                    match mcap::parse_record(head[0], inner) {
                         Ok(Record::Channel(c)) => {
                             channels.insert(c.id, c.topic);
                         }
@@ -639,7 +702,7 @@ pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -
                         }
                         Ok(_) => {}
                         Err(e) => {
-                            bad = Some(format!("a chunk is damaged ({e}); the messages before it in that chunk were read"));
+                            bad = Some(format!("a record inside a chunk does not parse ({e}); the messages before it in that chunk were read"));
                             break;
                         }
                     }
@@ -686,6 +749,35 @@ fn deliver(
     let topic = channels.get(&id).map_or("?", |s| s.as_str());
     *report.counts.entry(topic.to_string()).or_insert(0) += 1;
     each(&Message { topic, log_time, data, attachments: &report.attachments, metadata: &report.metadata })
+}
+
+/// A chunk's records, decompressed, with its CRC checked.
+fn verified_chunk<'a>(h: &mcap::records::ChunkHeader, data: &'a [u8]) -> Result<std::borrow::Cow<'a, [u8]>, String> {
+    if h.uncompressed_size > MAX_RECORD {
+        return Err(format!("a chunk claims {} bytes uncompressed, more than a quad log's chunks hold (corrupted)", h.uncompressed_size));
+    }
+    let raw: std::borrow::Cow<[u8]> = match h.compression.as_str() {
+        "" => std::borrow::Cow::Borrowed(data),
+        "zstd" => std::borrow::Cow::Owned(zstd::bulk::decompress(data, h.uncompressed_size as usize).map_err(|e| format!("a chunk does not decompress ({e}): damaged"))?),
+        other => return Err(format!("chunk compression `{other}` is not one a quad log uses")),
+    };
+    if raw.len() as u64 != h.uncompressed_size {
+        return Err(format!("a chunk decompresses to {} bytes, its header says {} (damaged)", raw.len(), h.uncompressed_size));
+    }
+    let crc = crc32fast::hash(&raw);
+    if h.uncompressed_crc != 0 && crc != h.uncompressed_crc {
+        return Err(format!("a chunk's CRC is {crc:#010x}, its header says {:#010x} (a byte was changed); no message of it was read", h.uncompressed_crc));
+    }
+    Ok(raw)
+}
+
+/// An attachment record's lengths fit its body.
+fn attachment_fits(b: &[u8]) -> bool {
+    let u32_at = |p: usize| b.get(p..p.checked_add(4)?).map(|s| u32::from_le_bytes(s.try_into().expect("4 bytes")) as usize);
+    let Some(p) = u32_at(16).and_then(|n| 20usize.checked_add(n)) else { return false };
+    let Some(p) = u32_at(p).and_then(|m| p.checked_add(4)?.checked_add(m)) else { return false };
+    let Some(dl) = b.get(p..p.saturating_add(8)).map(|s| u64::from_le_bytes(s.try_into().expect("8 bytes"))) else { return false };
+    (p as u64).checked_add(8).and_then(|x| x.checked_add(dl)).and_then(|x| x.checked_add(4)).is_some_and(|end| end <= b.len() as u64)
 }
 
 fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {

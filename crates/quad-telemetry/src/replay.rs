@@ -53,6 +53,8 @@ pub fn replay(path: &Path) -> Result<ReplayReport, LogError> {
             if f.cycle != 1 {
                 return Err(format!("the log starts at cycle {}; replay needs the run from its first cycle (record with `quadd run --log`)", f.cycle));
             }
+        } else if f.cycle <= last_cycle {
+            return Err(format!("cycle {} follows cycle {last_cycle}: the log's cycles go backwards", f.cycle));
         } else if f.cycle != last_cycle + 1 {
             return Err(format!("cycles {}..{} are missing from the log; replay needs every cycle", last_cycle + 1, f.cycle - 1));
         }

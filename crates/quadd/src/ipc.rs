@@ -2,9 +2,12 @@
 //! clients that live in `quadd`: the logger process (`quadd log --out`) and
 //! `quadd ctl`.
 //!
-//! The real-time thread only publishes (a loan, a copy, a send: no syscall,
-//! no notification); safe overflow means a subscriber that stops reading loses
-//! its oldest frames and never slows the loop. Everything an operator sends
+//! The real-time thread only publishes (a loan, a copy, a send; no event
+//! notification); safe overflow means a subscriber that stops reading loses
+//! its oldest frames and never slows the loop. One cost stays on that thread:
+//! iceoryx2's `send` sets up the shared-memory connection of a subscriber that
+//! has just attached (an open and an mmap, once per subscriber), so attach
+//! loggers and viewers before the robot moves where that matters. Everything an operator sends
 //! arrives on the daemon's main thread, which validates and clamps it and
 //! hands it to the loop through its lock-free slot.
 //!
@@ -204,7 +207,9 @@ pub struct Hub {
     teleop: Teleop,
     pending: Vec<(u32, Active, Instant)>,
     drive_active: bool,
-    last_drive_stamp: u64,
+    /// When the last accepted stream sample arrived (staleness is measured on
+    /// the daemon's clock: a sender's stamp only rejects samples already old).
+    last_drive_rx: Option<Instant>,
     last_update: Instant,
     pub received: u64,
 }
@@ -232,15 +237,16 @@ impl Hub {
             teleop,
             pending: Vec::new(),
             drive_active: false,
-            last_drive_stamp: 0,
+            last_drive_rx: None,
             last_update: Instant::now(),
             received: 0,
         })
     }
 
-    /// Takes what arrived; returns the requests to hand to the loop, each with
-    /// the sequence number `next_seq` gives it.
-    pub fn poll(&mut self, mut next_seq: impl FnMut(Request) -> u32) {
+    /// Takes what arrived and hands each accepted request to `next_seq`, which
+    /// sends it to the loop and returns its sequence number. While `stopping`
+    /// (the daemon sits down to end) only e-stops are taken.
+    pub fn poll(&mut self, stopping: bool, mut next_seq: impl FnMut(Request) -> u32) {
         if self.last_update.elapsed() > Duration::from_millis(20) {
             // late subscribers of the description get its history sample
             let _ = self.describe_pub.update_connections();
@@ -249,6 +255,9 @@ impl Hub {
         while let Ok(Some(active)) = self.server.receive() {
             self.received += 1;
             match validate(&active, &self.teleop) {
+                Ok(request) if stopping && !matches!(request, Request::Estop) => {
+                    let _ = active.send_copy(ModeResponse::new(0, false, &format!("refused: the daemon is stopping (sitting down); only an e-stop is taken, not `{}`", request.name())));
+                }
                 Ok(request) => {
                     let seq = next_seq(request);
                     if matches!(request, Request::Estop) {
@@ -271,19 +280,22 @@ impl Hub {
         let now = now_ns();
         let timeout_ns = (self.teleop.stream_timeout_s * 1e9) as u64;
         if let Some(d) = latest
-            && d.stamp_ns != self.last_drive_stamp
+            && !stopping
         {
-            self.last_drive_stamp = d.stamp_ns;
+            // a sample already stale, stamped in the future (another clock), or not finite is dropped
             let fresh = now.saturating_sub(d.stamp_ns) < timeout_ns && d.stamp_ns <= now + 1_000_000;
             if fresh && d.velocity.iter().all(|v| v.is_finite()) {
                 let gait = if d.gait == 1 { Gait::Crawl } else { Gait::Trot };
                 next_seq(Request::Walk { gait, velocity: clamp(d.velocity, &self.teleop) });
                 self.drive_active = true;
+                self.last_drive_rx = Some(Instant::now());
             }
         }
-        if self.drive_active && now.saturating_sub(self.last_drive_stamp) >= timeout_ns {
+        if self.drive_active && self.last_drive_rx.is_none_or(|t| t.elapsed().as_secs_f64() >= self.teleop.stream_timeout_s) {
             self.drive_active = false;
-            next_seq(Request::Stop);
+            if !stopping {
+                next_seq(Request::Stop);
+            }
         }
         // unanswered for too long
         self.pending.retain(|(seq, active, at)| {
@@ -431,7 +443,7 @@ pub fn run_logger(args: &IpcArgs, out: &std::path::Path, opts: LogOptions, durat
         if any {
             last_frame = Instant::now();
         } else {
-            w.flush().map_err(|e| e.to_string())?;
+            w.flush_if_due().map_err(|e| e.to_string())?;
             // the daemon gone: no publisher and nothing for a second
             if last_frame.elapsed() > Duration::from_secs(1) && cycles.dynamic_config().number_of_publishers() == 0 {
                 break;

@@ -237,6 +237,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     // without IPC the run goes on (driven by its scenario), and says so
     let mut hub = match crate::ipc::Hub::open(&opts.ipc, &meta, cfg.teleop) {
         Ok(h) => Some(h),
+        // with no scenario, IPC is the only operator: a daemon nobody can command does not start
+        Err(e) if scenario.entries.is_empty() => return Err(format!("no operator commands over IPC, and no scenario: {e}")),
         Err(e) => {
             eprintln!("warning: no operator commands over IPC: {e}");
             None
@@ -378,10 +380,9 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             }
             last_truth = Some(s);
         }
-        if ending.is_none()
-            && let Some(hub) = hub.as_mut()
-        {
-            hub.poll(|request| {
+        if let Some(hub) = hub.as_mut() {
+            // while ending (sitting down) only an e-stop is taken
+            hub.poll(ending.is_some(), |request| {
                 let seq = send(&mut op, request);
                 say(opts.quiet, t, &format!("operator (ipc): {} as command {seq}", request.name()));
                 seq
@@ -402,8 +403,13 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         h.close();
     }
     logger_done.store(true, Ordering::Release);
-    let log_stats = match logger {
-        Some(l) => Some(l.join()?),
+    // a failed logger is reported, not allowed to hide the run's own summary
+    let log_stats = match logger.map(crate::telemetry::Logger::join) {
+        Some(Ok(s)) => Some(Ok(s)),
+        Some(Err(e)) => {
+            eprintln!("error: the log: {e}");
+            Some(Err(e))
+        }
         None => None,
     };
     mb.sim_stop.store(true, Ordering::Relaxed);
@@ -440,7 +446,10 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         "limit_code_cycles": rec.limit_code_cycles,
         "loop": { "rate_hz": rate, "lockstep": false, "cycles": stats.cycles, "overruns": stats.overruns, "timing": stats.to_json(), "setup": notes },
         "ipc": { "instance": opts.ipc.instance, "published": published, "publish_failures": publish_failures, "requests": hub.as_ref().map_or(0, |h| h.received), "available": hub.is_some() },
-        "log": log_stats.as_ref().map(|s| json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes })),
+        "log": log_stats.as_ref().map(|r| match r {
+            Ok(s) => json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes }),
+            Err(e) => json!({ "error": e }),
+        }),
         "segments": segments.iter().map(Segment::to_json).collect::<Vec<_>>(),
     });
     if let Some(path) = &opts.summary_json {
@@ -493,6 +502,7 @@ fn pair(buses: &[u8], devices: Vec<String>, flag: &str) -> Result<Vec<(u8, Strin
 fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailboxes, period_ns: u64, state_bus: &mut Option<crate::ipc::StateBus>) -> Result<LoopStats, String> {
     let mut commands = [ServoCommand::Query; SERVOS];
     let mut op = OperatorCommand::default();
+    let (mut seen_estop, mut held) = (0u32, None::<OperatorCommand>);
     let mut imu = ImuInput::default();
     let mut ack: Option<DiagAck> = None;
     let mut streak = 0u32;
@@ -502,13 +512,18 @@ fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailbo
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> Result<(), String> {
         while !mb.quit.load(Ordering::Relaxed) {
             let start = dl.wait();
-            if let Some(c) = mb.command.pop() {
-                op = c;
-            }
-            // an e-stop newer than the command wins
+            // an e-stop is delivered in the first cycle after it was asked, whatever
+            // else came: a newer command waits for the next cycle, an older one is dropped
+            let popped = held.take().or_else(|| mb.command.pop());
             let e = mb.estop_seq.load(Ordering::Acquire);
-            if e > op.seq {
+            if e > seen_estop {
+                seen_estop = e;
+                held = popped.filter(|c| c.seq > e);
                 op = OperatorCommand { seq: e, request: Request::Estop };
+            } else if let Some(c) = popped
+                && c.seq > op.seq
+            {
+                op = c;
             }
             // a sample is valid for the cycle it arrives in: a stalled IMU is a missing one
             imu.valid = false;

@@ -69,8 +69,8 @@ impl Logger {
                             break;
                         }
                         if !any {
-                            // the periodic flush happens inside `cycle`; an idle loop flushes here
-                            w.flush().map_err(|e| e.to_string())?;
+                            // the periodic flush happens inside `cycle`; an idle loop flushes when due
+                            w.flush_if_due().map_err(|e| e.to_string())?;
                             std::thread::sleep(std::time::Duration::from_millis(2));
                         }
                     },
@@ -129,7 +129,7 @@ fn info(file: &Path, as_json: bool) -> Result<(String, bool), String> {
             return Ok(());
         };
         if let Some((c, _)) = last
-            && f.cycle > c + 1
+            && f.cycle > c.saturating_add(1)
         {
             dropped += f.cycle - c - 1;
             if gaps.len() < 100 {
@@ -147,7 +147,7 @@ fn info(file: &Path, as_json: bool) -> Result<(String, bool), String> {
     })
     .map_err(|e| e.to_string())?;
     let duration = match (first, last) {
-        (Some(a), Some(b)) => (b.1 - a.1) as f64 * 1e-9,
+        (Some(a), Some(b)) => b.1.saturating_sub(a.1) as f64 * 1e-9,
         _ => 0.0,
     };
     let j = json!({
