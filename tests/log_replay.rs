@@ -320,3 +320,46 @@ fn rotated_logs_are_each_self_describing_and_together_hold_every_cycle() {
     assert_eq!(Some(total), s["loop"]["cycles"].as_u64(), "every cycle in one of the files");
     assert_eq!(s["log"]["files"].as_array().unwrap().len(), 4, "{}", s["log"]);
 }
+
+#[test]
+fn the_report_page_holds_the_logs_data() {
+    let r = recorded();
+    let page = dir().join("report.html");
+    let o = quadd().arg("report").arg(&r.log).arg("--out").arg(&page).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let html = std::fs::read_to_string(&page).unwrap();
+    assert!(html.starts_with("<!doctype html>") && html.matches("<svg").count() >= 8, "tracking (4 legs), forces, margins (2), histogram");
+    let start = html.find("<script type=\"application/json\" id=\"quad-report-data\">").unwrap();
+    let body = &html[start..];
+    let json = &body[body.find('>').unwrap() + 1..body.find("</script>").unwrap()];
+    let v: Value = serde_json::from_str(&json.replace("<\\/", "</")).unwrap();
+    assert_eq!(v["cycles"], r.summary["loop"]["cycles"]);
+    // every plotted point is the log's own value at that cycle
+    let mut by_cycle = std::collections::HashMap::new();
+    quad_telemetry::log::read(&r.log, |m| {
+        if m.topic == CYCLE_TOPIC {
+            let f = CycleFrame::from_bytes(m.data).unwrap();
+            by_cycle.insert(f.cycle, f);
+        }
+        Ok(())
+    })
+    .unwrap();
+    let s = &v["series"];
+    let cycles = s["cycle"].as_array().unwrap();
+    assert!(cycles.len() > 500 && cycles.len() <= 1500, "{}", cycles.len());
+    let same = |a: &Value, b: f64| if b.is_finite() { (a.as_f64().unwrap() - b).abs() < 1e-12 } else { a.is_null() };
+    for (k, c) in cycles.iter().enumerate() {
+        let f = &by_cycle[&c.as_u64().unwrap()];
+        for i in 0..12 {
+            assert!(same(&s["q_rad"][k][i], f.input.servos[i].position_rad), "q at cycle {c}");
+            assert!(same(&s["q_cmd_rad"][k][i], f.output.record.q_cmd_rad[i]), "q_cmd at cycle {c}");
+        }
+        assert!(same(&s["static_margin_m"][k], f.output.record.static_margin_m));
+        assert!(same(&s["foot_force_z_n"][k][0], f.output.record.foot_force_n[0][2]));
+    }
+    // the histogram counts every period, the events hold the run's states
+    let bins: u64 = v["period_histogram"]["bins"].as_array().unwrap().iter().map(|b| b.as_u64().unwrap()).sum();
+    assert_eq!(bins + 1, v["cycles"].as_u64().unwrap());
+    let events: Vec<&str> = v["events"].as_array().unwrap().iter().map(|e| e["what"].as_str().unwrap()).collect();
+    assert!(events.contains(&"state: standing") && events.contains(&"state: sitting_down"), "{events:?}");
+}

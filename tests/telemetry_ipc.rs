@@ -256,6 +256,15 @@ fn a_daemon_killed_with_sigkill_does_not_block_the_next_start() {
     let mut second = daemon(&inst, 3.0, &sum);
     let log = d.join("k2.mcap");
     let mut lg = logger(&inst, &log);
+    // and `quadd top --once --json` reads its live state
+    let o = quadd(&inst).args(["top", "--once", "--json"]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let top: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(top["instance"], inst.as_str());
+    assert_eq!(top["state"], "idle");
+    assert!(top["cycle"].as_u64().unwrap() > 0);
+    assert_eq!(top["servos"].as_array().unwrap().len(), 12);
+    assert!(top["servos"][0]["position_rad"].is_f64() && top["loop"]["period_us"] == 2500.0, "{top}");
     assert!(wait_with_timeout(&mut second, 30).success());
     assert!(wait_with_timeout(&mut lg, 15).success());
     let s = summary(&sum);

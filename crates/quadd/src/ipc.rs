@@ -581,3 +581,118 @@ pub fn run_ctl(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result<(Stri
         std::thread::sleep(Duration::from_millis(2));
     }
 }
+
+/// One frame as `quadd top` shows it (and `--once --json` prints it).
+fn digest(inst: &str, f: &CycleFrame, missed: u64) -> serde_json::Value {
+    use quad_telemetry::frame::{state_of, step_of};
+    let r = &f.output.record;
+    let fin = |v: f64| if v.is_finite() { json!(v) } else { serde_json::Value::Null };
+    json!({
+        "instance": inst,
+        "cycle": f.cycle,
+        "time_s": f.input.time_ns as f64 * 1e-9,
+        "state": state_of(r.state).map_or("?", |s| s.name()),
+        "step": step_of(r.step).name(),
+        "homed": r.homed == 1,
+        "fault": r.fault_kind(),
+        "height_m": fin(r.est_height_m),
+        "rpy_rad": r.est_rpy_rad.map(fin),
+        "static_margin_m": fin(r.static_margin_m),
+        "margin_k": fin(r.margin_k),
+        "battery_v": fin(r.est_battery_v),
+        "loop": { "period_us": f.timing.period_ns as f64 * 1e-3, "wake_late_us": f.timing.wake_late_ns as f64 * 1e-3, "bus_us": f.timing.bus_ns as f64 * 1e-3, "compute_us": f.timing.compute_ns as f64 * 1e-3, "overruns": f.timing.overruns },
+        "missed_by_this_view": missed,
+        "servos": (0..quad_config::SERVOS).map(|i| {
+            let s = &f.input.servos[i];
+            json!({ "index": i, "fresh": s.fresh == 1, "mode": s.mode, "fault": s.fault, "position_rad": fin(s.position_rad), "q_cmd_rad": fin(r.q_cmd_rad[i]), "torque_nm": fin(s.torque_nm), "temperature_c": fin(s.temperature_c) })
+        }).collect::<Vec<_>>(),
+    })
+}
+
+fn screen(d: &serde_json::Value) -> String {
+    let g = |v: &serde_json::Value| v.as_f64().map_or("  —".to_string(), |x| format!("{x:7.3}"));
+    let mut s = format!(
+        "quadd top — instance {}   cycle {}   t {:.2} s\x1b[K\nstate {} {}   homed {}   fault {}\x1b[K\nheight {} m   rpy {} {} {} rad   margin {} m   K {}   battery {} V\x1b[K\nloop: late {:.0} µs, bus {:.0} µs, compute {:.0} µs, overruns {}   (frames this view missed: {})\x1b[K\n\x1b[K\n servo   fresh mode fault   pos rad   cmd rad    τ N·m   temp °C\x1b[K\n",
+        d["instance"].as_str().unwrap_or(""),
+        d["cycle"],
+        d["time_s"].as_f64().unwrap_or(0.0),
+        d["state"].as_str().unwrap_or(""),
+        d["step"].as_str().unwrap_or(""),
+        d["homed"],
+        d["fault"].as_str().unwrap_or("none"),
+        g(&d["height_m"]),
+        g(&d["rpy_rad"][0]),
+        g(&d["rpy_rad"][1]),
+        g(&d["rpy_rad"][2]),
+        g(&d["static_margin_m"]),
+        g(&d["margin_k"]),
+        g(&d["battery_v"]),
+        d["loop"]["wake_late_us"].as_f64().unwrap_or(0.0),
+        d["loop"]["bus_us"].as_f64().unwrap_or(0.0),
+        d["loop"]["compute_us"].as_f64().unwrap_or(0.0),
+        d["loop"]["overruns"],
+        d["missed_by_this_view"],
+    );
+    for sv in d["servos"].as_array().into_iter().flatten() {
+        s += &format!(
+            "  {:>2}     {}   {:>3}  {:>4}  {}  {}  {}  {}\x1b[K\n",
+            sv["index"],
+            if sv["fresh"] == true { "yes" } else { " NO" },
+            sv["mode"],
+            sv["fault"],
+            g(&sv["position_rad"]),
+            g(&sv["q_cmd_rad"]),
+            g(&sv["torque_nm"]),
+            g(&sv["temperature_c"])
+        );
+    }
+    s
+}
+
+/// `quadd top`: the daemon's live state in the terminal, redrawn in place
+/// (cursor home, each line cleared: no flicker) ten times a second; `--once`
+/// prints one frame (`--json` as JSON) and exits.
+pub fn run_top(args: &IpcArgs, once: bool, json_out: bool, wait_s: f64) -> Result<(String, bool), String> {
+    use std::io::Write as _;
+    catch_signals();
+    let node = args.node("quadd-top")?;
+    let t0 = Instant::now();
+    let svc = loop {
+        match args.cycle_service(&node, false) {
+            Ok(s) => break s,
+            Err(e) if t0.elapsed().as_secs_f64() >= wait_s => return Err(format!("{e} (waited {wait_s} s)")),
+            Err(_) => std::thread::sleep(Duration::from_millis(20)),
+        }
+    };
+    let sub = svc.subscriber_builder().buffer_size(16).create().map_err(|e| format!("iceoryx2: subscriber: {e:?}"))?;
+    let (mut last, mut missed, mut drawn, mut last_frame) = (None::<CycleFrame>, 0u64, Instant::now() - Duration::from_secs(1), Instant::now());
+    if !once {
+        print!("\x1b[2J");
+    }
+    loop {
+        while let Ok(Some(s)) = sub.receive() {
+            if let Some(p) = &last {
+                missed += s.cycle.saturating_sub(p.cycle.saturating_add(1));
+            }
+            last = Some(*s);
+            last_frame = Instant::now();
+        }
+        if let Some(f) = &last {
+            if once {
+                let d = digest(&args.instance, f, 0);
+                return Ok((if json_out { serde_json::to_string_pretty(&d).map_err(|e| e.to_string())? } else { screen(&d).replace("\x1b[K", "") }, true));
+            }
+            if drawn.elapsed() >= Duration::from_millis(100) {
+                drawn = Instant::now();
+                let mut out = std::io::stdout().lock();
+                let _ = write!(out, "\x1b[H{}\x1b[J", screen(&digest(&args.instance, f, missed)));
+                let _ = out.flush();
+            }
+        }
+        let gone = last_frame.elapsed() > Duration::from_secs(2) && svc.dynamic_config().number_of_publishers() == 0;
+        if STOP.load(std::sync::atomic::Ordering::Relaxed) || gone || (last.is_none() && t0.elapsed().as_secs_f64() > wait_s + 5.0) {
+            return Ok((if gone { "quadd top: the daemon is gone".into() } else { String::new() }, !gone || last.is_some()));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}

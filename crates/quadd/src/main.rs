@@ -14,6 +14,7 @@ use clap::{Parser, Subcommand};
 mod bus_cmd;
 mod ipc;
 mod model_cmd;
+mod report;
 mod rt;
 mod rt_run;
 mod run_cmd;
@@ -116,6 +117,27 @@ enum Command {
         #[command(flatten)]
         ipc: ipc::IpcArgs,
     },
+    /// A running daemon's live state in the terminal (`--once --json` for scripts).
+    Top {
+        /// Print one frame and exit.
+        #[arg(long)]
+        once: bool,
+        /// With --once: JSON.
+        #[arg(long)]
+        json: bool,
+        /// Wait this long for the daemon to appear, s.
+        #[arg(long, default_value_t = 10.0, value_parser = positive_f64)]
+        wait: f64,
+        #[command(flatten)]
+        ipc: ipc::IpcArgs,
+    },
+    /// A self-contained HTML page of a recorded run (joint tracking, foot forces, margins, loop periods, events).
+    Report {
+        file: PathBuf,
+        /// Where to write it (default: FILE with .html).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Send a running daemon a command and print its answer (accepted, or refused and why).
     Ctl {
         #[command(subcommand)]
@@ -203,6 +225,8 @@ fn main() -> ExitCode {
         }
         Command::Log { command: None, out: None, .. } => Err("quadd log: give --out FILE to record a running daemon, or `info FILE` / `export FILE --csv`".into()),
         Command::Ctl { command, json, ipc } => ipc::run_ctl(&ipc, &command, json),
+        Command::Top { once, json, wait, ipc } => ipc::run_top(&ipc, once, json, wait),
+        Command::Report { file, out } => report::run(&file, out.as_deref()).map(|t| (t, true)),
         Command::Replay { file, json } => telemetry::run_replay(&file, json),
         Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet, log, log_opts, ipc } => {
             if lockstep {
