@@ -332,7 +332,7 @@ fn the_report_page_holds_the_logs_data() {
     let start = html.find("<script type=\"application/json\" id=\"quad-report-data\">").unwrap();
     let body = &html[start..];
     let json = &body[body.find('>').unwrap() + 1..body.find("</script>").unwrap()];
-    let v: Value = serde_json::from_str(&json.replace("<\\/", "</")).unwrap();
+    let v: Value = serde_json::from_str(json).unwrap();
     assert_eq!(v["cycles"], r.summary["loop"]["cycles"]);
     // every plotted point is the log's own value at that cycle
     let mut by_cycle = std::collections::HashMap::new();

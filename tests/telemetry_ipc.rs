@@ -132,7 +132,7 @@ fn commands_reach_the_cycle_validated_clamped_acknowledged_and_logged() {
     assert!(ok, "{text}");
     std::thread::sleep(Duration::from_millis(800));
     // the e-stop wins over a velocity stream running at the same time, and latches; clear leaves it
-    let mut stream = quadd(&inst).args(["ctl", "drive", "0.2", "0", "0", "--seconds", "1.0"]).stdout(Stdio::null()).spawn().unwrap();
+    let mut stream = quadd(&inst).args(["ctl", "drive", "0.2", "0", "0", "--seconds", "2.5"]).stdout(Stdio::null()).spawn().unwrap();
     std::thread::sleep(Duration::from_millis(300));
     let (ok, text) = ctl(&inst, &["estop"]);
     assert!(ok && text.contains("e-stop"), "{text}");
@@ -152,6 +152,9 @@ fn commands_reach_the_cycle_validated_clamped_acknowledged_and_logged() {
 
     let f = frames(&log);
     assert!(f.len() > 500, "{} frames", f.len());
+    let o = quadd(&inst).args(["log", "info", "--json"]).arg(&log).output().unwrap();
+    let info: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(info["dropped_cycles"], 0, "the logger kept up (else the checks below could miss cycles)");
     // every operator command the cycle saw, in order (the inputs of the log)
     let mut cmds: Vec<(u32, u8, [f64; 4], u64)> = Vec::new();
     for fr in &f {
@@ -253,7 +256,7 @@ fn a_daemon_killed_with_sigkill_does_not_block_the_next_start() {
     let _ = first.wait();
     // same instance again: the dead node's publisher and server are cleaned up
     let sum = d.join("k2.json");
-    let mut second = daemon(&inst, 3.0, &sum);
+    let mut second = daemon(&inst, 8.0, &sum);
     let log = d.join("k2.mcap");
     let mut lg = logger(&inst, &log);
     // and `quadd top --once --json` reads its live state

@@ -47,6 +47,8 @@ pub const CONFIG_ATTACHMENT: &str = "config/quad_v2.toml";
 pub const URDF_ATTACHMENT: &str = "config/robot.urdf";
 /// Largest record (and decompressed chunk) the reader accepts; the writer's chunks are ~1 MiB.
 const MAX_RECORD: u64 = 256 << 20;
+/// Largest decompressed chunk accepted (the writer's are ~1 MiB).
+const MAX_CHUNK: u64 = 64 << 20;
 
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
@@ -291,7 +293,7 @@ impl LogWriter {
         if let Some(prev) = &self.last
             && f.cycle > prev.cycle.saturating_add(1)
         {
-            self.stats.missed += f.cycle - prev.cycle - 1;
+            self.stats.missed = self.stats.missed.saturating_add(f.cycle - prev.cycle - 1);
         }
         self.write(|c| c.cycle, t, f.as_bytes())?;
         self.stats.cycles += 1;
@@ -573,6 +575,10 @@ pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -
                 report.damage = damage(offset, what.into());
                 break;
             }
+            Ok(9) if footer => {
+                report.damage = damage(offset, "records follow the footer (not an MCAP file's end)".into());
+                break;
+            }
             Ok(9) => {}
             Ok(8) if !in_data => {
                 // the closing magic is 8 bytes
@@ -690,6 +696,11 @@ pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -
                         break;
                     };
                     p += 9 + inner.len();
+                    // a chunk holds schemas, channels and messages: nothing else is parsed
+                    // (mcap's parser trusts an attachment's own lengths)
+                    if !matches!(head[0], 0x03..=0x05) {
+                        continue;
+                    }
                     match mcap::parse_record(head[0], inner) {
                         Ok(Record::Channel(c)) => {
                             channels.insert(c.id, c.topic);
@@ -753,7 +764,7 @@ fn deliver(
 
 /// A chunk's records, decompressed, with its CRC checked.
 fn verified_chunk<'a>(h: &mcap::records::ChunkHeader, data: &'a [u8]) -> Result<std::borrow::Cow<'a, [u8]>, String> {
-    if h.uncompressed_size > MAX_RECORD {
+    if h.uncompressed_size > MAX_CHUNK {
         return Err(format!("a chunk claims {} bytes uncompressed, more than a quad log's chunks hold (corrupted)", h.uncompressed_size));
     }
     let raw: std::borrow::Cow<[u8]> = match h.compression.as_str() {

@@ -16,13 +16,14 @@
 //! 1. An e-stop from any source wins: it bypasses the command slot (the loop
 //!    reads it first, every cycle), and the controller latches it until `clear`.
 //! 2. Mode changes (stand, sit, posture, walk with a held velocity, stop,
-//!    clear) form one stream in arrival order: the latest wins, each is
-//!    acknowledged with the controller's own answer (a command replaced before
-//!    the loop took it is answered "superseded").
-//! 3. A velocity stream (`quadd ctl drive`, the gamepad) takes over while it is
-//!    fresh: each new sample becomes a walk command, clamped to
-//!    `teleop.max_velocity`. Silent for `teleop.stream_timeout_s`, it is stale:
-//!    the daemon sends `stop` (walking ends, standing stays).
+//!    clear) are queued in arrival order and none is lost (the loop takes one
+//!    per cycle); each is acknowledged with the controller's own answer.
+//! 3. A velocity stream (`quadd ctl drive`, the gamepad) is latest-wins, in a
+//!    slot of its own the loop reads after the mode queue: each fresh sample
+//!    becomes a walk command, clamped to `teleop.max_velocity`; a mode change
+//!    that came after a sample supersedes it. Silent for
+//!    `teleop.stream_timeout_s`, the stream is stale: the daemon sends `stop`
+//!    (walking ends, standing stays).
 //!
 //! Stale resources of a killed process (kill -9) are removed when a node
 //! starts (iceoryx2's dead-node cleanup, also run explicitly). The root
@@ -244,9 +245,10 @@ impl Hub {
     }
 
     /// Takes what arrived and hands each accepted request to `next_seq`, which
-    /// sends it to the loop and returns its sequence number. While `stopping`
+    /// sends it to the loop and returns its sequence number (its flag: the
+    /// request comes from the velocity stream, latest-wins, not a mode change). While `stopping`
     /// (the daemon sits down to end) only e-stops are taken.
-    pub fn poll(&mut self, stopping: bool, mut next_seq: impl FnMut(Request) -> u32) {
+    pub fn poll(&mut self, stopping: bool, mut next_seq: impl FnMut(Request, bool) -> u32) {
         if self.last_update.elapsed() > Duration::from_millis(20) {
             // late subscribers of the description get its history sample
             let _ = self.describe_pub.update_connections();
@@ -259,7 +261,7 @@ impl Hub {
                     let _ = active.send_copy(ModeResponse::new(0, false, &format!("refused: the daemon is stopping (sitting down); only an e-stop is taken, not `{}`", request.name())));
                 }
                 Ok(request) => {
-                    let seq = next_seq(request);
+                    let seq = next_seq(request, false);
                     if matches!(request, Request::Estop) {
                         // the e-stop is taken by the loop every cycle: answer now
                         let _ = active.send_copy(ModeResponse::new(seq, true, "accepted: e-stop"));
@@ -286,7 +288,7 @@ impl Hub {
             let fresh = now.saturating_sub(d.stamp_ns) < timeout_ns && d.stamp_ns <= now + 1_000_000;
             if fresh && d.velocity.iter().all(|v| v.is_finite()) {
                 let gait = if d.gait == 1 { Gait::Crawl } else { Gait::Trot };
-                next_seq(Request::Walk { gait, velocity: clamp(d.velocity, &self.teleop) });
+                next_seq(Request::Walk { gait, velocity: clamp(d.velocity, &self.teleop) }, true);
                 self.drive_active = true;
                 self.last_drive_rx = Some(Instant::now());
             }
@@ -294,7 +296,7 @@ impl Hub {
         if self.drive_active && self.last_drive_rx.is_none_or(|t| t.elapsed().as_secs_f64() >= self.teleop.stream_timeout_s) {
             self.drive_active = false;
             if !stopping {
-                next_seq(Request::Stop);
+                next_seq(Request::Stop, true);
             }
         }
         // unanswered for too long
@@ -672,7 +674,7 @@ pub fn run_top(args: &IpcArgs, once: bool, json_out: bool, wait_s: f64) -> Resul
     loop {
         while let Ok(Some(s)) = sub.receive() {
             if let Some(p) = &last {
-                missed += s.cycle.saturating_sub(p.cycle.saturating_add(1));
+                missed = missed.saturating_add(s.cycle.saturating_sub(p.cycle.saturating_add(1)));
             }
             last = Some(*s);
             last_frame = Instant::now();
@@ -691,7 +693,10 @@ pub fn run_top(args: &IpcArgs, once: bool, json_out: bool, wait_s: f64) -> Resul
         }
         let gone = last_frame.elapsed() > Duration::from_secs(2) && svc.dynamic_config().number_of_publishers() == 0;
         if STOP.load(std::sync::atomic::Ordering::Relaxed) || gone || (last.is_none() && t0.elapsed().as_secs_f64() > wait_s + 5.0) {
-            return Ok((if gone { "quadd top: the daemon is gone".into() } else { String::new() }, !gone || last.is_some()));
+            if last.is_none() {
+                return Err(format!("no cycle frame from instance `{}` within {:.0} s", args.instance, t0.elapsed().as_secs_f64()));
+            }
+            return Ok((if gone { "quadd top: the daemon is gone".into() } else { String::new() }, true));
         }
         std::thread::sleep(Duration::from_millis(5));
     }

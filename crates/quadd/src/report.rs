@@ -36,6 +36,7 @@ pub fn run(file: &Path, out: Option<&Path>) -> Result<String, String> {
     let mut n = 0u64;
     let mut periods_us: Vec<f64> = Vec::new();
     let mut last_t: Option<u64> = None;
+    let mut first_t: Option<u64> = None;
     let mut events: Vec<(f64, String)> = Vec::new();
     let mut prev: Option<CycleFrame> = None;
     let mut names: Vec<String> = Vec::new();
@@ -54,6 +55,7 @@ pub fn run(file: &Path, out: Option<&Path>) -> Result<String, String> {
             periods_us.push(f.input.time_ns.saturating_sub(t0) as f64 * 1e-3);
         }
         last_t = Some(f.input.time_ns);
+        first_t.get_or_insert(f.input.time_ns);
         let r = &f.output.record;
         let t = f.input.time_ns as f64 * 1e-9;
         let p = prev.map(|p| p.output.record);
@@ -133,7 +135,7 @@ pub fn run(file: &Path, out: Option<&Path>) -> Result<String, String> {
         esc(&title),
         esc(&title),
         n,
-        s.t.last().copied().unwrap_or(0.0) - s.t.first().copied().unwrap_or(0.0),
+        last_t.unwrap_or(0).saturating_sub(first_t.unwrap_or(0)) as f64 * 1e-9,
         esc(&source),
         rep.damage.as_ref().map_or(String::new(), |d| format!(" — <b>damaged {}</b>: what is shown was read before it", esc(&d.to_string())))
     );
@@ -163,8 +165,12 @@ pub fn run(file: &Path, out: Option<&Path>) -> Result<String, String> {
     }
     html += "</table>";
     // the data, for scripts; `</` cannot occur in serde_json's output of these values except in strings: escape it
-    let _ = writeln!(html, "<script type=\"application/json\" id=\"quad-report-data\">{}</script></body></html>", data.to_string().replace("</", "<\\/"));
+    // no `<` inside the script element at all (JSON's \u003c is the same string)
+    let _ = writeln!(html, "<script type=\"application/json\" id=\"quad-report-data\">{}</script></body></html>", data.to_string().replace('<', "\\u003c"));
     let out_path = out.map(Path::to_path_buf).unwrap_or_else(|| file.with_extension("html"));
+    if out_path == file {
+        return Err(format!("{}: the report would overwrite its own log; give --out", file.display()));
+    }
     std::fs::write(&out_path, html).map_err(|e| format!("{}: {e}", out_path.display()))?;
     Ok(format!("{}: {n} cycles, {} events → {}", file.display(), events.len(), out_path.display()))
 }

@@ -75,8 +75,10 @@ extern "C" fn on_signal(_: libc::c_int) {
 
 /// Queues between the loop and the rest.
 struct Mailboxes {
-    /// The operator's latest command (capacity 1: the latest wins).
+    /// Mode changes, in arrival order (never overwritten while there is room).
     command: ArrayQueue<OperatorCommand>,
+    /// The velocity stream's latest sample as a command (capacity 1: the latest wins).
+    velocity: ArrayQueue<OperatorCommand>,
     /// The sequence number of the latest e-stop (0: none): read by the loop every
     /// cycle before anything else, so an e-stop from any source always wins.
     estop_seq: AtomicU32,
@@ -166,7 +168,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let period_ns = (1e9 / rate).round() as u64;
     let frames = opts.log.as_ref().map(|_| Arc::new(ArrayQueue::new(2048)));
     let mb = Arc::new(Mailboxes {
-        command: ArrayQueue::new(1),
+        command: ArrayQueue::new(32),
+        velocity: ArrayQueue::new(1),
         estop_seq: AtomicU32::new(0),
         frames: frames.clone(),
         records: ArrayQueue::new(8192),
@@ -229,20 +232,26 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         Link::Fdcanusb(_) => "fdcanusb",
     };
     let meta = crate::telemetry::log_meta(&cfg, &params, rate, source)?;
-    let logger_done = Arc::new(AtomicBool::new(false));
-    let logger = match (&opts.log, &frames) {
-        (Some(path), Some(q)) => Some(crate::telemetry::Logger::spawn(path.clone(), meta.clone(), opts.log_options, crate::telemetry::Feed::Queue(q.clone(), logger_done.clone()))?),
-        _ => None,
-    };
     // without IPC the run goes on (driven by its scenario), and says so
     let mut hub = match crate::ipc::Hub::open(&opts.ipc, &meta, cfg.teleop) {
         Ok(h) => Some(h),
         // with no scenario, IPC is the only operator: a daemon nobody can command does not start
-        Err(e) if scenario.entries.is_empty() => return Err(format!("no operator commands over IPC, and no scenario: {e}")),
+        Err(e) if scenario.entries.is_empty() => {
+            mb.sim_stop.store(true, Ordering::Relaxed);
+            if let Some(h) = sim_thread {
+                let _ = h.join();
+            }
+            return Err(format!("no operator commands over IPC, and no scenario: {e}"));
+        }
         Err(e) => {
             eprintln!("warning: no operator commands over IPC: {e}");
             None
         }
+    };
+    let logger_done = Arc::new(AtomicBool::new(false));
+    let logger = match (&opts.log, &frames) {
+        (Some(path), Some(q)) => Some(crate::telemetry::Logger::spawn(path.clone(), meta.clone(), opts.log_options, crate::telemetry::Feed::Queue(q.clone(), logger_done.clone()))?),
+        _ => None,
     };
     let ctrl = Controller::new(params, model.clone());
     if !opts.quiet {
@@ -307,10 +316,12 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let duration = scenario.duration_s;
     let mut sim_failed = false;
     // every operator command, whatever its source, goes through here (see ipc.rs: arbitration)
-    let send = |op: &mut OperatorCommand, request: Request| -> u32 {
-        *op = OperatorCommand { seq: op.seq + 1, request };
+    let send = |op: &mut OperatorCommand, request: Request, stream: bool| -> u32 {
+        *op = OperatorCommand { seq: op.seq.saturating_add(1), request };
         if matches!(request, Request::Estop) {
             mb.estop_seq.store(op.seq, Ordering::Release);
+        } else if stream {
+            mb.velocity.force_push(*op);
         } else {
             mb.command.force_push(*op);
         }
@@ -339,7 +350,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             let state = last_rec.map(|r| r.state);
             // standing: sit down; standing up: sit once it stands
             if !asked && state == Some(State::Standing) {
-                send(&mut op, Request::Sit);
+                send(&mut op, Request::Sit, false);
                 ending = Some((at, true));
             }
             let settled = !matches!(state, Some(State::Standing | State::SittingDown | State::StandingUp));
@@ -355,7 +366,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             }
             match e.action {
                 Action::Operator(request) => {
-                    send(&mut op, request);
+                    send(&mut op, request, false);
                     say(opts.quiet, t, &format!("operator: {}", request.name()));
                 }
                 Action::Push { force, seconds } => {
@@ -382,8 +393,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         }
         if let Some(hub) = hub.as_mut() {
             // while ending (sitting down) only an e-stop is taken
-            hub.poll(ending.is_some(), |request| {
-                let seq = send(&mut op, request);
+            hub.poll(ending.is_some(), |request, stream| {
+                let seq = send(&mut op, request, stream);
                 say(opts.quiet, t, &format!("operator (ipc): {} as command {seq}", request.name()));
                 seq
             });
@@ -514,7 +525,9 @@ fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailbo
             let start = dl.wait();
             // an e-stop is delivered in the first cycle after it was asked, whatever
             // else came: a newer command waits for the next cycle, an older one is dropped
-            let popped = held.take().or_else(|| mb.command.pop());
+            // mode changes first (in order), then the stream's latest sample; an older
+            // sample than the command acted on is stale and dropped
+            let popped = held.take().or_else(|| mb.command.pop()).or_else(|| mb.velocity.pop());
             let e = mb.estop_seq.load(Ordering::Acquire);
             if e > seen_estop {
                 seen_estop = e;

@@ -131,7 +131,7 @@ fn info(file: &Path, as_json: bool) -> Result<(String, bool), String> {
         if let Some((c, _)) = last
             && f.cycle > c.saturating_add(1)
         {
-            dropped += f.cycle - c - 1;
+            dropped = dropped.saturating_add(f.cycle - c - 1);
             if gaps.len() < 100 {
                 gaps.push((c + 1, f.cycle - 1));
             }
