@@ -107,6 +107,11 @@ fn a_lockstep_log_holds_every_cycle_and_says_what_ran() {
             sent += f.can.sent.iter().filter(|c| c.present == 1 && c.size > 0).count() as u64;
             received += f.can.received.iter().filter(|c| c.present == 1).count() as u64;
             frames += 1;
+            // per-foot position, velocity and contact in every cycle once the joints are known
+            if frames > 10 {
+                let r = &f.output.record;
+                assert!(r.est_feet_m.iter().chain(&r.est_feet_vel_mps).flatten().all(|v| v.is_finite()), "cycle {}", f.cycle);
+            }
         }
         Ok(())
     })

@@ -152,6 +152,7 @@ impl Estimator {
             velocity_mps: [self.velocity.x, self.velocity.y, self.velocity.z],
             rpy_rad: [r, p, y],
             feet_m: self.feet.map(|f| [f.x, f.y, f.z]),
+            feet_vel_mps: self.feet_vel.map(|v| [v.x, v.y, v.z]),
             contacts: *contacts,
             battery_v: self.battery_v,
         }

@@ -397,6 +397,8 @@ pub struct Estimate {
     pub rpy_rad: [f64; 3],
     /// Soles in the chassis frame, m.
     pub feet_m: [[f64; 3]; LEGS],
+    /// Soles' velocity relative to the chassis (chassis axes, from J·q̇), m/s.
+    pub feet_vel_mps: [[f64; 3]; LEGS],
     pub contacts: [bool; LEGS],
     /// Filtered battery voltage (lowest servo), V.
     pub battery_v: f64,

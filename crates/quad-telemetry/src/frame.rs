@@ -175,6 +175,7 @@ pub struct RecordOut {
     pub est_velocity_mps: [f64; 3],
     pub est_rpy_rad: [f64; 3],
     pub est_feet_m: [[f64; 3]; LEGS],
+    pub est_feet_vel_mps: [[f64; 3]; LEGS],
     pub est_battery_v: f64,
     /// The fault's numbers (see `fault_kind`): rad/limit, volts/limit, joint bounds, error.
     pub fault_values: [f64; 3],
@@ -208,7 +209,7 @@ pub struct RecordOut {
     pub name: [u8; 24],
     pub _pad: [u8; 6],
 }
-pod!(RecordOut, 8 * (1 + 3 + 2 + 12 + 12 + 12 + 1 + 3 + 3 + 12 + 1 + 3 + 3) + 8 * 5 + 8 + 10 + 4 + 12 + 24 + 6);
+pod!(RecordOut, 8 * (1 + 3 + 2 + 12 + 12 + 12 + 1 + 3 + 3 + 12 + 12 + 1 + 3 + 3) + 8 * 5 + 8 + 10 + 4 + 12 + 24 + 6);
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -627,6 +628,7 @@ impl RecordOut {
             est_velocity_mps: e.velocity_mps,
             est_rpy_rad: e.rpy_rad,
             est_feet_m: e.feet_m,
+            est_feet_vel_mps: e.feet_vel_mps,
             est_battery_v: e.battery_v,
             cycle: r.cycle,
             time_ns: r.time_ns,
@@ -786,6 +788,7 @@ impl CycleOut {
                 est_velocity_mps,
                 est_rpy_rad,
                 est_feet_m,
+                est_feet_vel_mps,
                 est_battery_v,
                 contacts,
                 target_height_m,

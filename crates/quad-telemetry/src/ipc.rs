@@ -17,8 +17,8 @@ pub fn service(instance: &str, what: &str) -> String {
 
 /// How many cycle frames a subscriber's buffer holds before the oldest go
 /// (safe overflow: the publisher never waits). At 1 kHz, half a second. The
-/// publisher's shared memory holds every subscriber's buffer (4 × 512 × 4 kB
-/// ≈ 8.6 MB), locked with the daemon's `mlockall`: the daemon's memlock limit
+/// publisher's shared memory holds every subscriber's buffer (4 × 512 × 4.3 kB
+/// ≈ 8.7 MB), locked with the daemon's `mlockall`: the daemon's memlock limit
 /// must allow it (root, or `LimitMEMLOCK=infinity` under systemd).
 pub const CYCLE_BUFFER: usize = 512;
 pub const MAX_SUBSCRIBERS: usize = 4;
