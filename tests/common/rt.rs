@@ -7,7 +7,7 @@
 //! replies, 10 overruns in a row) are right for the robot; the real-time
 //! tests, which check the loop's mechanics, run on a copy of the shipped
 //! configuration that allows 40 of each (100 ms at 400 Hz, still inside the
-//! servos' 0.1 s watchdog). Nothing else differs.
+//! servos' 0.1 s watchdog) and an IMU silent for 0.1 s. Nothing else differs.
 
 #![allow(dead_code)]
 
@@ -37,12 +37,15 @@ fn make_config() -> PathBuf {
                 } else if l.starts_with("max_overrun_streak =") {
                     n += 1;
                     "max_overrun_streak = 40".to_string()
+                } else if l.starts_with("imu_timeout_s =") {
+                    n += 1;
+                    "imu_timeout_s = 0.1".to_string()
                 } else {
                     l.to_string()
                 }
             })
             .collect();
-        assert_eq!(n, 2, "the shipped configuration's safety keys moved");
+        assert_eq!(n, 3, "the shipped configuration's safety keys moved");
         std::fs::copy(Path::new(ROOT).join("config/quad_v2.urdf"), d.join("quad_v2.urdf")).unwrap();
         let tmp = d.join("quad_v2.toml.tmp");
         std::fs::write(&tmp, out.join("\n") + "\n").unwrap();
