@@ -537,6 +537,19 @@ impl Controller {
                 Ok(())
             }
             (Request::Stand, State::StandingUp | State::Standing) => Ok(()),
+            (Request::Home, State::Idle) => {
+                // homed or not: a home asked for is done again (a servo swapped while idle)
+                self.state = State::Homing;
+                self.phase = Phase::StopAll { since: t };
+                self.stand_after_homing = false;
+                Ok(())
+            }
+            (Request::Home, State::Homing) => {
+                // a stand asked for earlier is withdrawn: homing ends folded
+                self.stand_after_homing = false;
+                Ok(())
+            }
+            (Request::Home, State::Folded) => Ok(()),
             (Request::Sit, State::Standing) => {
                 self.state = State::SittingDown;
                 // back down to the attitude it rose from: on a slope, parallel to the ground
@@ -545,7 +558,7 @@ impl Controller {
                 self.phase = Phase::FootMove { t0: t, duration: self.p.stand.sit_down_s, from, to, stage: 0 };
                 Ok(())
             }
-            (Request::Sit, State::Folded) => {
+            (Request::Sit, State::Folded | State::Homing) => {
                 self.state = State::Idle;
                 self.phase = Phase::None;
                 self.stand_after_homing = false;

@@ -60,6 +60,9 @@ pub enum Request {
     None,
     /// Home if needed, then stand up.
     Stand,
+    /// Home (again, if homed already) and hold the resting pose (`folded`);
+    /// the gamepad's SELECT. A `sit` from `folded` or `homing` stops the servos.
+    Home,
     /// Sit down, then stop the servos.
     Sit,
     Posture(PostureRequest),
@@ -81,6 +84,7 @@ impl Request {
         match self {
             Request::None => "none",
             Request::Stand => "stand",
+            Request::Home => "home",
             Request::Sit => "sit",
             Request::Posture(_) => "posture",
             Request::Walk { .. } => "walk",

@@ -188,6 +188,7 @@ fn every_transition_and_guard() {
         Request::Stop,
         Request::Estop,
         Request::Clear,
+        Request::Home,
     ];
     // (state to reach, request) → (accepted, state after)
     let expect = |s: State, r: &Request| -> (bool, State) {
@@ -197,6 +198,8 @@ fn every_transition_and_guard() {
             (Idle, Request::Stand) => (true, Homing),
             (Idle, Request::Sit) => (true, Idle),
             (Homing, Request::Stand) => (true, Homing),
+            (Idle, Request::Home) | (Homing, Request::Home) => (true, Homing),
+            (Homing, Request::Sit) => (true, Idle),
             (StandingUp, Request::Stand) | (Standing, Request::Stand) => (true, s),
             (Standing, Request::Sit) => (true, SittingDown),
             (Standing, Request::Posture(_)) | (Standing, Request::Stop) => (true, Standing),
@@ -281,6 +284,40 @@ fn folded_sit_goes_idle_and_stand_rises() {
     let out = q.cycle(&mut sat);
     assert_eq!((out.record.state, result(&out)), (State::Idle, CommandResult::Accepted));
     assert_eq!(q.run(&mut sat, 1.0).record.state, State::Idle);
+}
+
+#[test]
+fn home_ends_folded_and_held_and_sit_stops_the_servos() {
+    let mut c = controller();
+    let mut p = Plant::new(&c);
+    p.command(Request::Home);
+    p.until(&mut c, State::Folded, 10.0);
+    // it stays folded, holding the resting pose (no stand-up follows)
+    let out = p.run(&mut c, 1.0);
+    assert_eq!(out.record.state, State::Folded);
+    assert!(out.commands.iter().all(|c| matches!(c, ServoCommand::Position(_))), "{:?}", out.commands);
+    // a second `home` while folded changes nothing; `stand` rises from here
+    p.command(Request::Home);
+    assert_eq!(result(&p.cycle(&mut c)), CommandResult::Accepted);
+    let (mut c2, mut p2) = (c.clone(), p.clone());
+    p2.command(Request::Stand);
+    assert_eq!(p2.cycle(&mut c2).record.state, State::StandingUp);
+    // `sit` while folded: idle, every servo stopped
+    p.command(Request::Sit);
+    let out = p.run(&mut c, 0.1);
+    assert_eq!(out.record.state, State::Idle);
+    assert!(out.commands.iter().all(|c| *c == ServoCommand::Stop));
+    // homed and idle, `home` homes again (a servo may have been swapped)
+    p.command(Request::Home);
+    assert_eq!(p.cycle(&mut c).record.state, State::Homing);
+    // and a `home` after a `stand` during homing withdraws the stand-up
+    let mut c = controller();
+    let mut p = Plant::new(&c);
+    p.command(Request::Stand);
+    p.until(&mut c, State::Homing, 1.0);
+    p.command(Request::Home);
+    p.until(&mut c, State::Folded, 10.0);
+    assert_eq!(p.run(&mut c, 0.5).record.state, State::Folded);
 }
 
 #[test]

@@ -93,6 +93,7 @@ pub mod request {
     pub const STOP: u8 = 5;
     pub const ESTOP: u8 = 6;
     pub const CLEAR: u8 = 7;
+    pub const HOME: u8 = 8;
 }
 
 /// The operator command: posture `[height, roll, pitch, yaw]` (bit i of
@@ -464,6 +465,7 @@ impl CommandIn {
             Request::Stop => request::STOP,
             Request::Estop => request::ESTOP,
             Request::Clear => request::CLEAR,
+            Request::Home => request::HOME,
         };
         o
     }
@@ -487,6 +489,7 @@ impl CommandIn {
             request::STOP => Request::Stop,
             request::ESTOP => Request::Estop,
             request::CLEAR => Request::Clear,
+            request::HOME => Request::Home,
             r => return Err(FrameError::Code { field: "request", value: r as u32 }),
         };
         Ok(OperatorCommand { seq: self.seq, request })
@@ -853,6 +856,7 @@ mod tests {
             Request::Stop,
             Request::Estop,
             Request::Clear,
+            Request::Home,
         ];
         for r in requests {
             let i = input(r);

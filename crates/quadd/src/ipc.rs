@@ -362,6 +362,7 @@ fn validate(r: &ModeRequest, t: &Teleop) -> Result<Request, String> {
         code::STOP => Request::Stop,
         code::ESTOP => Request::Estop,
         code::CLEAR => Request::Clear,
+        code::HOME => Request::Home,
         k => return Err(format!("unknown request kind {k}")),
     })
 }
@@ -510,6 +511,8 @@ pub enum CtlCommand {
     Estop,
     /// Leave fault or e-stop for idle.
     Clear,
+    /// Home (again) and hold the resting pose; `sit` then stops the servos.
+    Home,
 }
 
 fn gait_code(g: &str) -> Result<u8, String> {
@@ -551,6 +554,7 @@ pub fn run_ctl(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result<(Stri
         CtlCommand::Stop => r.kind = code::STOP,
         CtlCommand::Estop => r.kind = code::ESTOP,
         CtlCommand::Clear => r.kind = code::CLEAR,
+        CtlCommand::Home => r.kind = code::HOME,
         CtlCommand::Walk { gait, vx, vy, wz } => {
             r.kind = code::WALK;
             r.gait = gait_code(gait)?;

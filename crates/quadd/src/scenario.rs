@@ -223,6 +223,7 @@ impl Scenario {
                     "stop" => Request::Stop,
                     "estop" => Request::Estop,
                     "clear" => Request::Clear,
+                    "home" => Request::Home,
                     "posture" => {
                         only(&["height", "roll", "pitch", "yaw"])?;
                         for (k, v) in posture_keys {
