@@ -153,6 +153,7 @@ struct RawConfig {
     safety: Safety,
     poses: Poses,
     teleop: Teleop,
+    gamepad: Gamepad,
 }
 
 /// Loop timing and environment.
@@ -315,6 +316,29 @@ pub struct Teleop {
     pub stream_timeout_s: f64,
 }
 
+/// The operator's gamepad (evdev): which device, and how its sticks read.
+/// The button mapping is the F710's (quadd's `gamepad` module); full stick is
+/// `teleop.max_velocity`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gamepad {
+    /// An event device to use (e.g. `/dev/input/by-id/…-event-joystick`); empty: search by ids or name.
+    #[serde(default)]
+    pub path: String,
+    /// USB vendor and product ids to look for (the F710 in "X" mode: 046d:c21f).
+    pub vendor: u16,
+    pub product: u16,
+    /// Or a device whose name contains this.
+    pub name: String,
+    /// Fraction of a stick's half-range that reads as zero; beyond it the
+    /// reading rises from 0 to 1 (no step at the dead zone's edge).
+    pub dead_zone: f64,
+    /// Body height rate at full right-stick deflection, m/s.
+    pub max_height_rate_m_s: f64,
+    /// While no device is open, look again this often, s (evdev has no hotplug).
+    pub rescan_s: f64,
+}
+
 /// What makes the controller fault, and how it stops.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -371,6 +395,7 @@ pub struct RobotConfig {
     pub safety: Safety,
     pub poses: Poses,
     pub teleop: Teleop,
+    pub gamepad: Gamepad,
     /// The URDF's text when this is the built-in copy.
     pub built_in_urdf: Option<&'static str>,
     /// The configuration's own text, as read (logs store it, so that a log says what ran).
@@ -441,6 +466,16 @@ impl RobotConfig {
         }
         if !(raw.teleop.stream_timeout_s.is_finite() && raw.teleop.stream_timeout_s >= 0.02 && raw.teleop.stream_timeout_s <= 2.0) {
             return Err(invalid("teleop.stream_timeout_s", format!("must be in [0.02, 2] s (a stale stream must stop the robot soon), got {}", raw.teleop.stream_timeout_s)));
+        }
+        let g = &raw.gamepad;
+        if !(g.dead_zone.is_finite() && (0.0..=0.5).contains(&g.dead_zone)) {
+            return Err(invalid("gamepad.dead_zone", format!("must be in [0, 0.5] (a fraction of the stick's half-range), got {}", g.dead_zone)));
+        }
+        if !(g.max_height_rate_m_s.is_finite() && g.max_height_rate_m_s > 0.0 && g.max_height_rate_m_s <= 0.2) {
+            return Err(invalid("gamepad.max_height_rate_m_s", format!("must be in (0, 0.2] m/s, got {}", g.max_height_rate_m_s)));
+        }
+        if !(g.rescan_s.is_finite() && (0.1..=10.0).contains(&g.rescan_s)) {
+            return Err(invalid("gamepad.rescan_s", format!("must be in [0.1, 10] s, got {}", g.rescan_s)));
         }
         positive("homing.max_torque_nm", raw.homing.max_torque_nm)?;
         positive("poses.deploy_velocity_limit_turns_per_s", raw.poses.deploy_velocity_limit_turns_per_s)?;
@@ -580,6 +615,7 @@ impl RobotConfig {
             built_in_urdf: None,
             text: text.to_string(),
             teleop: raw.teleop,
+            gamepad: raw.gamepad,
         })
     }
 

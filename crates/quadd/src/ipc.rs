@@ -22,8 +22,16 @@
 //!    slot of its own the loop reads after the mode queue: each fresh sample
 //!    becomes a walk command, clamped to `teleop.max_velocity`; a mode change
 //!    that came after a sample supersedes it. Silent for
-//!    `teleop.stream_timeout_s`, the stream is stale: the daemon sends `stop`
-//!    (walking ends, standing stays).
+//!    `teleop.stream_timeout_s`, an IPC stream is stale: the daemon sends
+//!    `stop` (walking ends, standing stays).
+//! 4. The gamepad (gamepad.rs) sends on the same three paths: B is an e-stop,
+//!    its buttons are mode changes, its sticks are a stream — but only while
+//!    its deadman (RB) is held, and then it owns the stream: IPC samples are
+//!    dropped (counted) until RB is let go, which sends `stop`; so does the
+//!    gamepad's loss. (An e-stop from either source always wins; a `stop` or
+//!    `sit` from either is taken in order.)
+//!
+//! The lockstep run keeps the same paths in `inbox.rs`.
 //!
 //! Stale resources of a killed process (kill -9) are removed when a node
 //! starts (iceoryx2's dead-node cleanup, also run explicitly). The root
@@ -213,6 +221,8 @@ pub struct Hub {
     last_drive_rx: Option<Instant>,
     last_update: Instant,
     pub received: u64,
+    /// Stream samples dropped because the gamepad's deadman held the stream.
+    pub drive_ignored: u64,
 }
 
 impl Hub {
@@ -241,14 +251,17 @@ impl Hub {
             last_drive_rx: None,
             last_update: Instant::now(),
             received: 0,
+            drive_ignored: 0,
         })
     }
 
     /// Takes what arrived and hands each accepted request to `next_seq`, which
     /// sends it to the loop and returns its sequence number (its flag: the
     /// request comes from the velocity stream, latest-wins, not a mode change). While `stopping`
-    /// (the daemon sits down to end) only e-stops are taken.
-    pub fn poll(&mut self, stopping: bool, mut next_seq: impl FnMut(Request, bool) -> u32) {
+    /// (the daemon sits down to end) only e-stops are taken. While `pad_driving`
+    /// (the gamepad's deadman is held) the gamepad owns the velocity stream and
+    /// IPC samples are dropped.
+    pub fn poll(&mut self, stopping: bool, pad_driving: bool, mut next_seq: impl FnMut(Request, bool) -> u32) {
         if self.last_update.elapsed() > Duration::from_millis(20) {
             // late subscribers of the description get its history sample
             let _ = self.describe_pub.update_connections();
@@ -281,6 +294,12 @@ impl Hub {
         }
         let now = now_ns();
         let timeout_ns = (self.teleop.stream_timeout_s * 1e9) as u64;
+        if pad_driving {
+            // the gamepad's stream replaces this one; its end is the gamepad's to send
+            self.drive_ignored += latest.is_some() as u64;
+            self.drive_active = false;
+            latest = None;
+        }
         if let Some(d) = latest
             && !stopping
         {

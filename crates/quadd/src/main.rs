@@ -12,6 +12,8 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bus_cmd;
+mod gamepad;
+mod inbox;
 mod ipc;
 mod model_cmd;
 mod report;
@@ -96,7 +98,14 @@ enum Command {
         #[command(flatten)]
         log_opts: LogOpts,
         #[command(flatten)]
+        pad: PadArgs,
+        #[command(flatten)]
         ipc: ipc::IpcArgs,
+    },
+    /// The operator's gamepad: `list` the event devices, `check` a recording.
+    Gamepad {
+        #[command(subcommand)]
+        command: GamepadCommand,
     },
     /// Record a running daemon (`quadd log --out FILE`, its own process, subscribed
     /// to the state bus), or read logs (`quadd log info FILE`, `quadd log export FILE --csv`).
@@ -211,6 +220,44 @@ pub fn load_config(flag: Option<&std::path::Path>, allow_built_in: bool) -> Resu
     Ok(cfg)
 }
 
+/// The operator's gamepad for `quadd run`.
+#[derive(clap::Args, Debug, Clone)]
+struct PadArgs {
+    /// Read the gamepad (evdev): the configured device (`[gamepad]`: path, ids or name), or this one.
+    #[arg(long, num_args = 0..=1, value_name = "DEVICE", conflicts_with = "gamepad_replay")]
+    gamepad: Option<Option<PathBuf>>,
+    /// Play a recorded gamepad session (evtest's output) into the run, from its start.
+    #[arg(long, value_name = "FILE")]
+    gamepad_replay: Option<PathBuf>,
+}
+
+impl PadArgs {
+    fn source(&self) -> Option<gamepad::PadChoice> {
+        match (&self.gamepad, &self.gamepad_replay) {
+            (_, Some(f)) => Some(gamepad::PadChoice::Replay(f.clone())),
+            (Some(d), None) => Some(gamepad::PadChoice::Device(d.clone())),
+            (None, None) => None,
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum GamepadCommand {
+    /// The event devices that look like gamepads, and which one the configuration picks.
+    List {
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// A recording (evtest's output) through the F710 mapping: the requests it makes.
+    Check {
+        file: PathBuf,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -228,9 +275,11 @@ fn main() -> ExitCode {
         Command::Top { once, json, wait, ipc } => ipc::run_top(&ipc, once, json, wait),
         Command::Report { file, out } => report::run(&file, out.as_deref()).map(|t| (t, true)),
         Command::Replay { file, json } => telemetry::run_replay(&file, json),
-        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet, log, log_opts, ipc } => {
+        Command::Gamepad { command: GamepadCommand::List { config } } => load_config(config.as_deref(), true).map(|c| (gamepad::list(&c.gamepad), true)),
+        Command::Gamepad { command: GamepadCommand::Check { file, config, json } } => load_config(config.as_deref(), true).and_then(|c| gamepad::check_recording(&c, &file, json)).map(|t| (t, true)),
+        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet, log, log_opts, pad, ipc } => {
             if lockstep {
-                run_cmd::run(run_cmd::RunOptions { config, scenario, lockstep, summary_json, quiet, log, log_options: log_opts.options() }).map(|t| (t, true))
+                run_cmd::run(run_cmd::RunOptions { config, scenario, lockstep, summary_json, quiet, log, log_options: log_opts.options(), gamepad: pad.source() }).map(|t| (t, true))
             } else {
                 let link = match (socketcan, fdcanusb) {
                     (Some(i), _) => rt_run::Link::SocketCan(i),
@@ -238,7 +287,7 @@ fn main() -> ExitCode {
                     _ => rt_run::Link::Sim,
                 };
                 let rt = rt::RtSetup { fifo_priority: (!no_rt).then_some(rt_priority), cpu, lock_memory: !no_rt };
-                rt_run::run(rt_run::RtOptions { config, scenario, summary_json, quiet, link, rate_hz: rate, rt, ipc, log, log_options: log_opts.options() }).map(|t| (t, true))
+                rt_run::run(rt_run::RtOptions { config, scenario, summary_json, quiet, link, rate_hz: rate, rt, ipc, log, log_options: log_opts.options(), gamepad: pad.source() }).map(|t| (t, true))
             }
         }
     };

@@ -57,6 +57,8 @@ pub struct RtOptions {
     /// Record the run (the logger on its own thread; the loop never waits for it).
     pub log: Option<PathBuf>,
     pub log_options: quad_telemetry::log::LogOptions,
+    /// The operator's gamepad (a device, or a recording played from the start).
+    pub gamepad: Option<crate::gamepad::PadChoice>,
 }
 
 /// What the simulator's thread is asked to do.
@@ -236,12 +238,12 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let mut hub = match crate::ipc::Hub::open(&opts.ipc, &meta, cfg.teleop) {
         Ok(h) => Some(h),
         // with no scenario, IPC is the only operator: a daemon nobody can command does not start
-        Err(e) if scenario.entries.is_empty() => {
+        Err(e) if scenario.entries.is_empty() && opts.gamepad.is_none() => {
             mb.sim_stop.store(true, Ordering::Relaxed);
             if let Some(h) = sim_thread {
                 let _ = h.join();
             }
-            return Err(format!("no operator commands over IPC, and no scenario: {e}"));
+            return Err(format!("no operator commands over IPC, and no scenario or gamepad: {e}"));
         }
         Err(e) => {
             eprintln!("warning: no operator commands over IPC: {e}");
@@ -252,6 +254,19 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let logger = match (&opts.log, &frames) {
         (Some(path), Some(q)) => Some(crate::telemetry::Logger::spawn(path.clone(), meta.clone(), opts.log_options, crate::telemetry::Feed::Queue(q.clone(), logger_done.clone()))?),
         _ => None,
+    };
+    let mut pad = match &opts.gamepad {
+        Some(c) => match crate::gamepad::RunPad::new(c, &cfg) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                mb.sim_stop.store(true, Ordering::Relaxed);
+                if let Some(h) = sim_thread {
+                    let _ = h.join();
+                }
+                return Err(e);
+            }
+        },
+        None => None,
     };
     let ctrl = Controller::new(params, model.clone());
     if !opts.quiet {
@@ -391,9 +406,27 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             }
             last_truth = Some(s);
         }
+        let pad_driving = pad.as_ref().is_some_and(|p| p.pad.driving());
+        if let Some(p) = pad.as_mut() {
+            let view = last_rec.map_or_else(|| crate::gamepad::View { state: State::Idle, target_height_m: stand_height }, |r| crate::gamepad::View { state: r.state, target_height_m: r.target_height_m });
+            let stopping = ending.is_some();
+            p.poll(now_ns().saturating_sub(t0), view, |a, note| {
+                if let Some(n) = note {
+                    say(opts.quiet, t, &n);
+                }
+                match a.map(crate::gamepad::Action::request) {
+                    // while ending (sitting down) only an e-stop is taken
+                    Some((r, stream)) if !stopping || matches!(r, Request::Estop) => {
+                        let seq = send(&mut op, r, stream);
+                        say(opts.quiet, t, &format!("operator (gamepad): {} as command {seq}", r.name()));
+                    }
+                    _ => {}
+                }
+            });
+        }
         if let Some(hub) = hub.as_mut() {
             // while ending (sitting down) only an e-stop is taken
-            hub.poll(ending.is_some(), |request, stream| {
+            hub.poll(ending.is_some(), pad_driving, |request, stream| {
                 let seq = send(&mut op, request, stream);
                 say(opts.quiet, t, &format!("operator (ipc): {} as command {seq}", request.name()));
                 seq
@@ -456,7 +489,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         "bus_errors": rec.bus_errors,
         "limit_code_cycles": rec.limit_code_cycles,
         "loop": { "rate_hz": rate, "lockstep": false, "cycles": stats.cycles, "overruns": stats.overruns, "timing": stats.to_json(), "setup": notes },
-        "ipc": { "instance": opts.ipc.instance, "published": published, "publish_failures": publish_failures, "requests": hub.as_ref().map_or(0, |h| h.received), "available": hub.is_some() },
+        "ipc": { "instance": opts.ipc.instance, "published": published, "publish_failures": publish_failures, "requests": hub.as_ref().map_or(0, |h| h.received), "drive_ignored": hub.as_ref().map_or(0, |h| h.drive_ignored), "available": hub.is_some() },
+        "gamepad": pad.as_ref().map(crate::gamepad::RunPad::to_json),
         "log": log_stats.as_ref().map(|r| match r {
             Ok(s) => json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes }),
             Err(e) => json!({ "error": e }),

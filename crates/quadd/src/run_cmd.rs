@@ -31,6 +31,8 @@ pub struct RunOptions {
     /// Record every cycle here (MCAP); the loop waits for the logger.
     pub log: Option<PathBuf>,
     pub log_options: quad_telemetry::log::LogOptions,
+    /// A gamepad recording to play in (a live device has no place on the simulated clock).
+    pub gamepad: Option<crate::gamepad::PadChoice>,
 }
 
 /// The simulated IMU's noise: white noise on rates, specific force and attitude.
@@ -338,6 +340,13 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         }
         None => (None, None),
     };
+    let mut pad = match &opts.gamepad {
+        Some(c @ crate::gamepad::PadChoice::Replay(_)) => Some(crate::gamepad::RunPad::new(c, &cfg)?),
+        Some(crate::gamepad::PadChoice::Device(_)) => {
+            return Err("--gamepad: a live gamepad needs the real-time loop (without --lockstep); in lockstep play a recording with --gamepad-replay FILE".into());
+        }
+        None => None,
+    };
     let mut ctrl = Controller::new(params, model.clone());
 
     if !opts.quiet {
@@ -355,6 +364,8 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
     let duration_ns = (scenario.duration_s * 1e9).round() as u64;
     let mut commands = [ServoCommand::Query; SERVOS];
     let mut op = OperatorCommand::default();
+    // every operator request goes through the arbitration rule (ipc.rs)
+    let mut inbox = crate::inbox::Inbox::default();
     let mut ack: Option<DiagAck> = None;
     let mut next_entry = 0;
     let mut segments: Vec<Segment> = Vec::new();
@@ -383,7 +394,7 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
             segments.push(Segment::new(e.t, t1, e.to_json(), &ls.sim.state(), &ground, last_rec.map_or(0, |r| r.lift_offs)));
             match e.action {
                 Action::Operator(request) => {
-                    op = OperatorCommand { seq: op.seq + 1, request };
+                    inbox.send(request, false);
                     say(opts.quiet, t_s, &format!("operator: {}", request.name()));
                 }
                 Action::Push { force, seconds } => {
@@ -418,6 +429,22 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
             next_entry += 1;
         }
 
+        if let Some(p) = pad.as_mut() {
+            let view = last_rec.map_or_else(|| crate::gamepad::View { state: State::Idle, target_height_m: stand_height }, |r| crate::gamepad::View { state: r.state, target_height_m: r.target_height_m });
+            p.poll(now, view, |a, note| {
+                if let Some(n) = note {
+                    say(opts.quiet, t_s, &n);
+                }
+                if let Some(a) = a {
+                    let (r, stream) = a.request();
+                    let seq = inbox.send(r, stream);
+                    say(opts.quiet, t_s, &format!("operator (gamepad): {} as command {seq}", r.name()));
+                }
+            });
+        }
+        if let Some(c) = inbox.next() {
+            op = c;
+        }
         let report = ls.cycle(&commands).map_err(|e| format!("t = {t_s:.3} s: the bus refused the controller's commands: {e}"))?;
         cycles += 1;
         if !opts.lockstep {
@@ -501,6 +528,7 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         "limit_code_cycles": rec.limit_code_cycles,
         "bus_errors": rec.bus_errors,
         "loop": { "cycles": cycles, "overruns": overruns, "rate_hz": cfg.control.loop_rate_hz, "lockstep": opts.lockstep },
+        "gamepad": pad.as_ref().map(crate::gamepad::RunPad::to_json),
         "log": log_stats.as_ref().map(|s| json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes })),
         "segments": segments.iter().map(Segment::to_json).collect::<Vec<_>>(),
     });
