@@ -408,7 +408,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         }
         let pad_driving = pad.as_ref().is_some_and(|p| p.pad.driving());
         if let Some(p) = pad.as_mut() {
-            let view = last_rec.map_or_else(|| crate::gamepad::View { state: State::Idle, target_height_m: stand_height }, |r| crate::gamepad::View { state: r.state, target_height_m: r.target_height_m });
+            let view =
+                last_rec.map_or_else(|| crate::gamepad::View { state: State::Idle, target_height_m: stand_height }, |r| crate::gamepad::View { state: r.state, target_height_m: r.target_height_m });
             let stopping = ending.is_some();
             p.poll(now_ns().saturating_sub(t0), view, |a, note| {
                 if let Some(n) = note {

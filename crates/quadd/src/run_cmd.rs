@@ -430,7 +430,8 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         }
 
         if let Some(p) = pad.as_mut() {
-            let view = last_rec.map_or_else(|| crate::gamepad::View { state: State::Idle, target_height_m: stand_height }, |r| crate::gamepad::View { state: r.state, target_height_m: r.target_height_m });
+            let view =
+                last_rec.map_or_else(|| crate::gamepad::View { state: State::Idle, target_height_m: stand_height }, |r| crate::gamepad::View { state: r.state, target_height_m: r.target_height_m });
             p.poll(now, view, |a, note| {
                 if let Some(n) = note {
                     say(opts.quiet, t_s, &n);
