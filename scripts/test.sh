@@ -19,15 +19,15 @@ fi
 
 # mjbots' moteus library drives `quadd sim serve` in an end-to-end test.
 venv=${QUAD_MOTEUS_VENV:-/tmp/quad-moteus-venv}
-if [ ! -x "$venv/bin/python" ] || ! "$venv/bin/python" -c 'import moteus, mcap' 2> /dev/null; then
-  python3 -m venv "$venv" && "$venv/bin/pip" install -q moteus==1.1.1 mcap==1.6.0 \
+if [ ! -x "$venv/bin/python" ] || ! "$venv/bin/python" -c 'import moteus, mcap, websockets' 2> /dev/null; then
+  python3 -m venv "$venv" && "$venv/bin/pip" install -q moteus==1.1.1 mcap==1.6.0 websockets==15.0.1 \
     || echo "scripts/test.sh: could not make the moteus venv in $venv; its test will say it is skipped" >&2
 fi
-if "$venv/bin/python" -c 'import moteus, mcap' 2> /dev/null; then
+if "$venv/bin/python" -c 'import moteus, mcap, websockets' 2> /dev/null; then
   export QUAD_MOTEUS_PYTHON="$venv/bin/python"
 fi
 
-cargo test --workspace
+cargo test --workspace --features quadd/live
 status=$?
 
 if [ -s "$skips" ]; then

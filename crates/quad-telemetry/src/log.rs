@@ -114,20 +114,57 @@ impl<W: Seek> Seek for Counting<W> {
     }
 }
 
-struct Channels {
-    cycle: u16,
-    joints: u16,
-    joint_cmds: u16,
-    tf: u16,
-    telemetry: u16,
-    events: u16,
-    operator: u16,
-    robot_description: u16,
+/// The log's channels, in the order of [`channel_specs`].
+#[derive(Debug, Clone, Copy)]
+enum Ch {
+    Cycle,
+    Joints,
+    JointCmds,
+    Tf,
+    Telemetry,
+    Events,
+    Operator,
+    RobotDescription,
+}
+
+/// A channel as another sink (the live view) must declare it.
+#[derive(Debug, Clone)]
+pub struct ChannelSpec {
+    pub topic: &'static str,
+    pub message_encoding: String,
+    pub schema: Option<foxglove::Schema>,
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// Every channel of a log, in a fixed order (a [`Mirror`] gets messages by index).
+pub fn channel_specs() -> Vec<ChannelSpec> {
+    let pe = JointStates::get_message_encoding();
+    let none = BTreeMap::new();
+    let mut cm = BTreeMap::new();
+    cm.insert("layout_version".to_string(), crate::frame::VERSION.to_string());
+    cm.insert("bytes".to_string(), std::mem::size_of::<CycleFrame>().to_string());
+    let spec = |topic, enc: &str, schema, metadata| ChannelSpec { topic, message_encoding: enc.to_string(), schema, metadata };
+    vec![
+        spec(CYCLE_TOPIC, CYCLE_ENCODING, None, cm),
+        spec("/joint_states", &pe, JointStates::get_schema(), none.clone()),
+        spec("/joint_commands", &pe, JointStates::get_schema(), none.clone()),
+        spec("/tf", &pe, FrameTransforms::get_schema(), none.clone()),
+        spec("/quad/telemetry", "json", None, none.clone()),
+        spec("/events", &pe, Log::get_schema(), none.clone()),
+        spec("/operator", "json", None, none.clone()),
+        spec("/robot_description", "json", Some(foxglove::Schema::new("std_msgs/String", "jsonschema", br#"{"type":"object","properties":{"data":{"type":"string"}}}"#.to_vec())), none),
+    ]
+}
+
+/// A second sink for everything the writer writes (the live view): it gets
+/// the channels once, then each message with the index of its channel.
+pub trait Mirror: Send {
+    fn message(&mut self, channel: usize, t_ns: u64, data: &[u8]);
 }
 
 struct Open {
     w: mcap::Writer<Counting<BufWriter<File>>>,
-    ch: Channels,
+    ids: Vec<u16>,
     path: PathBuf,
     first_ns: Option<u64>,
     bytes: Arc<AtomicU64>,
@@ -155,6 +192,10 @@ pub struct LogWriter {
     seq: u32,
     stats: WriteStats,
     buf: Vec<u8>,
+    mirror: Option<Box<dyn Mirror>>,
+    /// Whether there is a file (a live view alone has none).
+    to_file: bool,
+    last_description_ns: Option<u64>,
 }
 
 fn ts(ns: u64) -> Timestamp {
@@ -176,9 +217,39 @@ impl LogWriter {
             seq: 0,
             stats: WriteStats::default(),
             buf: Vec::with_capacity(8192),
+            mirror: None,
+            to_file: true,
+            last_description_ns: None,
         };
         w.open_file(path.to_path_buf())?;
         Ok(w)
+    }
+
+    /// Also hands every message to `mirror` (the live view).
+    pub fn with_mirror(mut self, mirror: Box<dyn Mirror>) -> Self {
+        self.mirror = Some(mirror);
+        self
+    }
+
+    /// A writer with no file: everything goes to `mirror` only.
+    pub fn mirror_only(meta: LogMeta, opts: LogOptions, mirror: Box<dyn Mirror>) -> Self {
+        let view_every_ns = if opts.view_hz.is_finite() && opts.view_hz > 0.0 { (1e9 / opts.view_hz) as u64 } else { u64::MAX };
+        LogWriter {
+            open: None,
+            base: PathBuf::new(),
+            meta,
+            opts,
+            last_flush: Instant::now(),
+            last_view_ns: None,
+            view_every_ns,
+            last: None,
+            seq: 0,
+            stats: WriteStats::default(),
+            buf: Vec::with_capacity(8192),
+            mirror: Some(mirror),
+            to_file: false,
+            last_description_ns: None,
+        }
     }
 
     fn mcap_err(&self, source: mcap::McapError) -> LogError {
@@ -212,45 +283,41 @@ impl LogWriter {
         for (name, media, text) in [(CONFIG_ATTACHMENT, "application/toml", &self.meta.config_text), (URDF_ATTACHMENT, "application/xml", &self.meta.urdf_text)] {
             w.attach(&mcap::Attachment { log_time: 0, create_time: 0, name: name.into(), media_type: media.into(), data: text.as_bytes().into() }).map_err(me)?;
         }
-        let schema = |w: &mut mcap::Writer<_>, s: Option<foxglove::Schema>| -> Result<u16, mcap::McapError> {
-            match s {
-                Some(s) => w.add_schema(&s.name, &s.encoding, &s.data),
-                None => Ok(0),
-            }
-        };
-        let js = schema(&mut w, JointStates::get_schema()).map_err(me)?;
-        let tf = schema(&mut w, FrameTransforms::get_schema()).map_err(me)?;
-        let lg = schema(&mut w, Log::get_schema()).map_err(me)?;
-        let mut cm = BTreeMap::new();
-        cm.insert("layout_version".to_string(), crate::frame::VERSION.to_string());
-        cm.insert("bytes".to_string(), std::mem::size_of::<CycleFrame>().to_string());
-        let none = BTreeMap::new();
-        let pe = JointStates::get_message_encoding();
-        let ch = Channels {
-            cycle: w.add_channel(0, CYCLE_TOPIC, CYCLE_ENCODING, &cm).map_err(me)?,
-            joints: w.add_channel(js, "/joint_states", &pe, &none).map_err(me)?,
-            joint_cmds: w.add_channel(js, "/joint_commands", &pe, &none).map_err(me)?,
-            tf: w.add_channel(tf, "/tf", &pe, &none).map_err(me)?,
-            telemetry: w.add_channel(0, "/quad/telemetry", "json", &none).map_err(me)?,
-            events: w.add_channel(lg, "/events", &pe, &none).map_err(me)?,
-            operator: w.add_channel(0, "/operator", "json", &none).map_err(me)?,
-            robot_description: {
-                let s = w.add_schema("std_msgs/String", "jsonschema", br#"{"type":"object","properties":{"data":{"type":"string"}}}"#).map_err(me)?;
-                w.add_channel(s, "/robot_description", "json", &none).map_err(me)?
-            },
-        };
+        // one schema record per distinct schema
+        let mut schemas: Vec<(String, u16)> = Vec::new();
+        let mut ids = Vec::new();
+        for c in channel_specs() {
+            let sid = match &c.schema {
+                None => 0,
+                Some(sc) => match schemas.iter().find(|(n, _)| n == &sc.name) {
+                    Some((_, id)) => *id,
+                    None => {
+                        let id = w.add_schema(&sc.name, &sc.encoding, &sc.data).map_err(me)?;
+                        schemas.push((sc.name.clone(), id));
+                        id
+                    }
+                },
+            };
+            ids.push(w.add_channel(sid, c.topic, &c.message_encoding, &c.metadata).map_err(me)?);
+        }
         self.stats.files.push(path.clone());
-        self.open = Some(Open { w, ch, path, first_ns: None, bytes });
+        self.open = Some(Open { w, ids, path, first_ns: None, bytes });
         self.last_view_ns = None;
         Ok(())
     }
 
-    fn write(&mut self, channel: impl Fn(&Channels) -> u16, t_ns: u64, data: &[u8]) -> Result<(), LogError> {
+    fn write(&mut self, ch: Ch, t_ns: u64, data: &[u8]) -> Result<(), LogError> {
         self.seq = self.seq.wrapping_add(1);
+        if let Some(m) = self.mirror.as_mut() {
+            m.message(ch as usize, t_ns, data);
+        }
+        if !self.to_file {
+            return Ok(());
+        }
         let Some(o) = self.open.as_mut() else {
             return Err(LogError::Format { file: self.base.clone(), what: "no log file is open (an earlier rotation failed)".into() });
         };
-        let header = mcap::records::MessageHeader { channel_id: channel(&o.ch), sequence: self.seq, log_time: t_ns, publish_time: t_ns };
+        let header = mcap::records::MessageHeader { channel_id: o.ids[ch as usize], sequence: self.seq, log_time: t_ns, publish_time: t_ns };
         let r = o.w.write_to_known_channel(&header, data);
         r.map_err(|e| self.mcap_err(e))
     }
@@ -267,7 +334,7 @@ impl LogWriter {
     pub fn event(&mut self, t_ns: u64, level: foxglove::messages::log::Level, text: &str) -> Result<(), LogError> {
         let m = Log { timestamp: Some(ts(t_ns)), level: level as i32, message: text.into(), name: "quadd".into(), file: String::new(), line: 0 };
         let b = self.encode(&m);
-        let r = self.write(|c| c.events, t_ns, &b);
+        let r = self.write(Ch::Events, t_ns, &b);
         self.buf = b;
         r
     }
@@ -288,14 +355,23 @@ impl LogWriter {
             o.first_ns = Some(t);
             // the URDF on a topic too, for the 3D panel's URDF layer (topic source)
             let j = json!({ "data": self.meta.urdf_text }).to_string();
-            self.write(|c| c.robot_description, t, j.as_bytes())?;
+            self.write(Ch::RobotDescription, t, j.as_bytes())?;
+            self.last_description_ns = Some(t);
+        }
+        // a live viewer may join at any time: it gets the URDF again every 2 s
+        if let Some(m) = self.mirror.as_mut()
+            && self.last_description_ns.is_none_or(|d| t.saturating_sub(d) >= 2_000_000_000)
+        {
+            self.last_description_ns = Some(t);
+            let j = json!({ "data": self.meta.urdf_text }).to_string();
+            m.message(Ch::RobotDescription as usize, t, j.as_bytes());
         }
         if let Some(prev) = &self.last
             && f.cycle > prev.cycle.saturating_add(1)
         {
             self.stats.missed = self.stats.missed.saturating_add(f.cycle - prev.cycle - 1);
         }
-        self.write(|c| c.cycle, t, f.as_bytes())?;
+        self.write(Ch::Cycle, t, f.as_bytes())?;
         self.stats.cycles += 1;
         self.events_of(f)?;
         if self.last_view_ns.is_none_or(|v| t.saturating_sub(v) >= self.view_every_ns) {
@@ -388,7 +464,7 @@ impl LogWriter {
         let cmd = &f.input.command;
         if self.last.is_none_or(|p| p.input.command.seq != cmd.seq) && cmd.seq != 0 {
             let j = json!({ "seq": cmd.seq, "request": cmd.request, "gait": cmd.gait, "present": cmd.present, "values": cmd.values });
-            self.write(|c| c.operator, t, j.to_string().as_bytes())?;
+            self.write(Ch::Operator, t, j.to_string().as_bytes())?;
         }
         Ok(())
     }
@@ -414,7 +490,7 @@ impl LogWriter {
                 .collect(),
         };
         let b = self.encode(&measured);
-        self.write(|c| c.joints, t, &b)?;
+        self.write(Ch::Joints, t, &b)?;
         self.buf = b;
         let commanded = JointStates {
             timestamp: Some(ts(t)),
@@ -429,7 +505,7 @@ impl LogWriter {
                 .collect(),
         };
         let b = self.encode(&commanded);
-        self.write(|c| c.joint_cmds, t, &b)?;
+        self.write(Ch::JointCmds, t, &b)?;
         self.buf = b;
         // world → chassis from the estimate (Z-Y-X Euler), chassis → each sole
         let [roll, pitch, yaw] = r.est_rpy_rad;
@@ -450,7 +526,7 @@ impl LogWriter {
             }
         }
         let b = self.encode(&FrameTransforms { transforms });
-        self.write(|c| c.tf, t, &b)?;
+        self.write(Ch::Tf, t, &b)?;
         self.buf = b;
         let fin = |v: f64| if v.is_finite() { json!(v) } else { serde_json::Value::Null };
         let tm = &f.timing;
@@ -477,7 +553,7 @@ impl LogWriter {
             "loop": { "period_ns": tm.period_ns, "wake_late_us": tm.wake_late_ns as f64 * 1e-3, "bus_us": tm.bus_ns as f64 * 1e-3, "compute_us": tm.compute_ns as f64 * 1e-3, "overruns": tm.overruns, "replies": tm.replies, "missing": tm.missing, "malformed": tm.malformed },
             "bus_errors": r.bus_errors,
         });
-        self.write(|c| c.telemetry, t, j.to_string().as_bytes())
+        self.write(Ch::Telemetry, t, j.to_string().as_bytes())
     }
 }
 

@@ -425,9 +425,30 @@ fn catch_signals() {
     }
 }
 
-/// `quadd log --out FILE`: the logger as its own process, subscribed to the state bus.
-pub fn run_logger(args: &IpcArgs, out: &std::path::Path, opts: LogOptions, duration_s: Option<f64>, wait_s: f64) -> Result<String, String> {
+/// The live view (`--live ADDR`), where this quadd was built with it.
+fn start_live(addr: &str) -> Result<Box<dyn quad_telemetry::log::Mirror>, String> {
+    #[cfg(feature = "live")]
+    {
+        let (view, port) = crate::live::LiveView::start(addr)?;
+        let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
+        eprintln!("quadd log: live view on ws://{host}:{port} (Foxglove: Open connection → Foxglove WebSocket)");
+        Ok(Box::new(view))
+    }
+    #[cfg(not(feature = "live"))]
+    {
+        Err(format!("--live {addr}: this quadd was built without the live view (cargo build --release -p quadd --features live)"))
+    }
+}
+
+/// `quadd log --out FILE` / `--live ADDR`: the logger as its own process,
+/// subscribed to the state bus, writing a file, serving the live view, or both.
+pub fn run_logger(args: &IpcArgs, out: Option<&std::path::Path>, live: Option<&str>, opts: LogOptions, duration_s: Option<f64>, wait_s: f64) -> Result<String, String> {
+    if out.is_none() && live.is_none() {
+        return Err("quadd log: give --out FILE, --live ADDR, or both".into());
+    }
     catch_signals();
+    // the port first: a bad address fails before any waiting
+    let mirror = live.map(start_live).transpose()?;
     let node = args.node("quadd-log")?;
     let t0 = Instant::now();
     // the daemon may still be starting: wait for its services
@@ -450,8 +471,18 @@ pub fn run_logger(args: &IpcArgs, out: &std::path::Path, opts: LogOptions, durat
         }
         std::thread::sleep(Duration::from_millis(10));
     };
-    let mut w = LogWriter::create(out, meta, opts).map_err(|e| e.to_string())?;
-    eprintln!("quadd log: recording instance `{}` into {}", args.instance, out.display());
+    let mut w = match (out, mirror) {
+        (Some(out), m) => {
+            let w = LogWriter::create(out, meta, opts).map_err(|e| e.to_string())?;
+            eprintln!("quadd log: recording instance `{}` into {}", args.instance, out.display());
+            match m {
+                Some(m) => w.with_mirror(m),
+                None => w,
+            }
+        }
+        (None, Some(m)) => LogWriter::mirror_only(meta, opts, m),
+        (None, None) => unreachable!("checked above"),
+    };
     let started = Instant::now();
     let mut last_frame = Instant::now();
     let mut frames = 0u64;

@@ -15,6 +15,8 @@ mod bus_cmd;
 mod gamepad;
 mod inbox;
 mod ipc;
+#[cfg(feature = "live")]
+mod live;
 mod model_cmd;
 mod report;
 mod rt;
@@ -115,6 +117,10 @@ enum Command {
         /// Record the daemon's cycles into this MCAP file until it stops, a signal, or --duration.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Serve the same channels live to the Foxglove app over WebSocket on HOST:PORT
+        /// (port 0: any free one); needs a quadd built with `--features live`.
+        #[arg(long, value_name = "HOST:PORT")]
+        live: Option<String>,
         /// Stop recording after this many seconds.
         #[arg(long, value_parser = positive_f64)]
         duration: Option<f64>,
@@ -266,11 +272,11 @@ fn main() -> ExitCode {
         Command::Servos { config, command } => servos_cmd::run(config.as_deref(), command),
         Command::Sim { config, command } => sim_cmd::run(config.as_deref(), command).map(|t| (t, true)),
         Command::Log { command: Some(command), .. } => telemetry::run_log(command),
-        Command::Log { command: None, out: Some(out), duration, wait, log_opts, ipc } => {
+        Command::Log { command: None, out, live, duration, wait, log_opts, ipc } if out.is_some() || live.is_some() => {
             let opts = quad_telemetry::log::LogOptions { flush_every_s: 0.05, ..log_opts.options() };
-            ipc::run_logger(&ipc, &out, opts, duration, wait).map(|t| (t, true))
+            ipc::run_logger(&ipc, out.as_deref(), live.as_deref(), opts, duration, wait).map(|t| (t, true))
         }
-        Command::Log { command: None, out: None, .. } => Err("quadd log: give --out FILE to record a running daemon, or `info FILE` / `export FILE --csv`".into()),
+        Command::Log { command: None, .. } => Err("quadd log: give --out FILE (and/or --live HOST:PORT) to record a running daemon, or `info FILE` / `export FILE --csv`".into()),
         Command::Ctl { command, json, ipc } => ipc::run_ctl(&ipc, &command, json),
         Command::Top { once, json, wait, ipc } => ipc::run_top(&ipc, once, json, wait),
         Command::Report { file, out } => report::run(&file, out.as_deref()).map(|t| (t, true)),
