@@ -19,10 +19,12 @@ url, seconds = sys.argv[1], float(sys.argv[2])
 out = {"server": None, "channels": [], "topics": {}}
 with connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], max_size=None, open_timeout=10) as ws:
     subs = {}
-    end = time.time() + seconds
-    while time.time() < end:
+    # the window starts with the first cycle frame (the daemon may still be starting)
+    give_up = time.time() + 30
+    end = None
+    while time.time() < (end or give_up):
         try:
-            m = ws.recv(timeout=max(0.01, end - time.time()))
+            m = ws.recv(timeout=max(0.01, (end or give_up) - time.time()))
         except TimeoutError:
             break
         if isinstance(m, str):
@@ -47,6 +49,10 @@ with connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], max
         c = subs.get(sid)
         if c is None:
             continue
+        if end is None:
+            if c["topic"] != "/quad/cycle":
+                continue
+            end = time.time() + seconds
         s = out["topics"].setdefault(c["topic"], {"count": 0, "sizes": set(), "first_t": t, "last_t": t, "sample": None})
         s["count"] += 1
         s["sizes"].add(len(payload))

@@ -29,9 +29,12 @@ async def main(path):
         print(f"servo {i}: mode {r.values[moteus.Register.MODE]} position {r.values[moteus.Register.POSITION]:.4f} rev "
               f"voltage {r.values[moteus.Register.VOLTAGE]:.1f} V")
 
-    # move each 0.03 rev from where it is, for 1.5 s of position commands
+    # move each 0.03 rev from where it is, for 1.5 s of position commands, away
+    # from its hard stop: resting, servo 22 (an upper leg) lies within 0.01 rev of
+    # its stop at 0.25 rev, where a move up would end
     start = {i: first[i].values[moteus.Register.POSITION] for i in ids}
-    target = {i: start[i] + 0.03 for i in ids}
+    away = {13: 1.0, 22: -1.0}
+    target = {i: start[i] + 0.03 * away[i] for i in ids}
     result = {}
     for _ in range(300):
         for i in ids:

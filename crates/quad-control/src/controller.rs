@@ -562,6 +562,8 @@ impl Controller {
                 self.state = State::Idle;
                 self.phase = Phase::None;
                 self.stand_after_homing = false;
+                // a diagnostic in flight when homing was stopped is no longer awaited
+                self.diag_waiting = None;
                 Ok(())
             }
             (Request::Sit, State::Idle) => Ok(()),

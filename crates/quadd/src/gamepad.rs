@@ -13,7 +13,7 @@
 //! | RB (held)          | `BTN_TR`              | deadman: walking needs it held             |
 //! | START              | `BTN_START`           | stand up / sit down (toggles)              |
 //! | BACK (SELECT)      | `BTN_SELECT`          | home / stop (toggles)                      |
-//! | Y                  | `BTN_WEST`            | gait: trot ↔ crawl                         |
+//! | Y                  | `BTN_WEST`            | gait: trot ↔ crawl (at once if walking)    |
 //! | B                  | `BTN_EAST`            | e-stop                                     |
 //! | A                  | `BTN_SOUTH`           | clear (leave e-stop or fault for idle)     |
 //!
@@ -23,7 +23,10 @@
 //! while it is held; RB released, or the device gone (read error, unplugged,
 //! its thread dead), sends `stop` — walking ends, standing stays. After a
 //! (re)connection RB must be pressed again: a deadman held down when the
-//! device appears does not count.
+//! device appears does not count. What no evdev reader can see: an F710 that
+//! leaves radio range *with RB held* reports RB held until it is back (and
+//! B with it is out of reach); keep a second e-stop (`quadd ctl estop`, the
+//! servos' power) within reach.
 //!
 //! Sticks: the dead zone is a fraction of the half-range from the device's
 //! own `absinfo`; beyond it the reading rises continuously from 0 to ±1 and
@@ -66,6 +69,9 @@ const XPAD_RANGE: (i32, i32) = (-32768, 32767);
 const DRIVE_EPS: f64 = 0.01;
 /// At most this often a new velocity or height, ns (50 Hz).
 const SEND_EVERY_NS: u64 = 20_000_000;
+
+/// The longest recording played or checked, s (a day).
+const MAX_RECORDING_S: f64 = 86_400.0;
 
 /// What the device side reports.
 #[derive(Debug, Clone, PartialEq)]
@@ -179,6 +185,8 @@ impl Pad {
     pub fn input(&mut self, i: &PadInput, t_ns: u64, view: View, out: &mut Vec<Action>) {
         match i {
             PadInput::Found { ranges, values, .. } => {
+                // found again without a loss (a recording): whatever it was doing ends
+                self.release(out);
                 self.found += 1;
                 self.connected = true;
                 self.deadman = false;
@@ -191,7 +199,7 @@ impl Pad {
                 }
                 self.raw = std::array::from_fn(|k| {
                     let (lo, hi) = self.ranges[k];
-                    lo + (hi - lo) / 2
+                    ((lo as i64 + hi as i64) / 2) as i32
                 });
                 for &(code, v) in values {
                     if let Some(k) = AXES.iter().position(|&a| a == code) {
@@ -248,10 +256,12 @@ impl Pad {
         self.tick(t_ns, view, out);
     }
 
-    /// The deadman let go (or the device gone): stop walking, if it was.
+    /// The deadman let go (or the device gone): stop walking, if it was. The
+    /// stop is a mode change, queued in order: a later stream sample or
+    /// posture can never supersede it.
     fn release(&mut self, out: &mut Vec<Action>) {
         if self.driving() && self.sent.is_some() {
-            out.push(Action::Stream(Request::Stop));
+            out.push(Action::Mode(Request::Stop));
         }
         self.deadman = false;
         self.sent = None;
@@ -266,7 +276,7 @@ impl Pad {
         // the first sample of a press goes at once; changes after it at most at 50 Hz
         if self.driving() && (self.sent.is_none() || t_ns.saturating_sub(self.last_send_ns) >= SEND_EVERY_NS) {
             let v = self.velocity();
-            let changed = self.sent.is_none_or(|s| (0..3).any(|k| (s[k] - v[k]).abs() > DRIVE_EPS * self.max_velocity[k]));
+            let changed = self.sent.is_none_or(|s| (0..3).any(|k| (s[k] - v[k]).abs() > DRIVE_EPS * self.max_velocity[k] || (v[k] == 0.0 && s[k] != 0.0)));
             if changed {
                 out.push(Action::Stream(Request::Walk { gait: self.gait, velocity: v }));
                 self.sent = Some(v);
@@ -289,6 +299,10 @@ impl Pad {
             if h != base {
                 self.height = Some(h);
                 out.push(Action::Mode(Request::Posture(PostureRequest { height_m: Some(h), ..Default::default() })));
+                // a mode change supersedes older stream samples: send the walk again after it
+                if self.driving() {
+                    self.sent = None;
+                }
             }
         }
     }
@@ -337,6 +351,9 @@ pub fn parse_recording(text: &str, file: &Path) -> Result<Vec<(u64, PadInput)>, 
             if t < start {
                 return Err(err(n, format!("time {t} s is before the recording's first event ({start} s)")));
             }
+            if t - start > MAX_RECORDING_S {
+                return Err(err(n, format!("time {t} s is {:.0} s after the first event (a recording spans at most {MAX_RECORDING_S} s; are two clocks mixed?)", t - start)));
+            }
             let at = ((t - start) * 1e9).round() as u64;
             if out.last().is_some_and(|(p, _): &(u64, PadInput)| at < *p) {
                 return Err(err(n, "events out of time order".into()));
@@ -353,7 +370,12 @@ pub fn parse_recording(text: &str, file: &Path) -> Result<Vec<(u64, PadInput)>, 
                         let num = s.split_whitespace().next().unwrap_or("");
                         num.parse().map_err(|_| err(n, format!("`{num}`: {} is not an integer", key.trim())))
                     };
-                    let (kind, code, value) = (field("type ")?, field("code ")?, field("value ")?);
+                    let kind = field("type ")?;
+                    if kind != EV_KEY as i64 && kind != EV_ABS as i64 {
+                        // EV_MSC and others (evtest prints MSC_SCAN's value in hex): not the pad's to read
+                        continue;
+                    }
+                    let (code, value) = (field("code ")?, field("value ")?);
                     let kind = u16::try_from(kind).map_err(|_| err(n, format!("type {kind} out of range")))?;
                     let code = u16::try_from(code).map_err(|_| err(n, format!("code {code} out of range")))?;
                     let value = i32::try_from(value).map_err(|_| err(n, format!("value {value} out of range")))?;
@@ -598,10 +620,14 @@ pub fn check_recording(cfg: &quad_config::RobotConfig, file: &Path, json_out: bo
     let mut lines = Vec::new();
     let mut rows = Vec::new();
     let mut out = Vec::new();
-    let end = inputs.last().map_or(0, |i| i.0) + 100_000_000;
+    let end = inputs.last().map_or(0, |i| i.0).saturating_add(100_000_000);
     let mut k = 0;
-    let mut t = 0;
+    let mut t = 0u64;
     while t <= end {
+        // idle (nothing held, nothing moving): jump to the next input
+        if !pad.driving() && pad.height.is_none() && k < inputs.len() && inputs[k].0 > t {
+            t = t.max(inputs[k].0 - inputs[k].0 % 2_500_000);
+        }
         while k < inputs.len() && inputs[k].0 <= t {
             pad.input(&inputs[k].1, t, view, &mut out);
             k += 1;
@@ -690,7 +716,7 @@ mod tests {
         let Some(Action::Stream(Request::Walk { velocity, .. })) = out.pop() else { panic!() };
         assert!((velocity[2] - 1.0).abs() < 1e-3);
         p.input(&ev(EV_KEY, BTN_TR, 0), 500_000_000, STANDING, &mut out);
-        assert_eq!(out, [Action::Stream(Request::Stop)]);
+        assert_eq!(out, [Action::Mode(Request::Stop)]);
         out.clear();
         p.tick(600_000_000, STANDING, &mut out);
         assert!(out.is_empty(), "released: no more samples");
@@ -704,7 +730,7 @@ mod tests {
         p.input(&ev(EV_ABS, ABS_X, 32767), 30_000_000, STANDING, &mut out);
         out.clear();
         p.input(&PadInput::Lost("unplugged".into()), 40_000_000, STANDING, &mut out);
-        assert_eq!(out, [Action::Stream(Request::Stop)]);
+        assert_eq!(out, [Action::Mode(Request::Stop)]);
         out.clear();
         // back, the deadman still down: not driving until pressed again
         p.input(&PadInput::Found { name: "t".into(), ranges: vec![], values: vec![(ABS_Y, -32768)] }, 1_000_000_000, STANDING, &mut out);

@@ -28,7 +28,7 @@
 //!    its buttons are mode changes, its sticks are a stream — but only while
 //!    its deadman (RB) is held, and then it owns the stream: IPC samples are
 //!    dropped (counted) until RB is let go, which sends `stop`; so does the
-//!    gamepad's loss. (An e-stop from either source always wins; a `stop` or
+//!    gamepad's loss. Every `stop` (a stale stream's too) is a mode change. (An e-stop from either source always wins; a `stop` or
 //!    `sit` from either is taken in order.)
 //!
 //! The lockstep run keeps the same paths in `inbox.rs`.
@@ -315,7 +315,8 @@ impl Hub {
         if self.drive_active && self.last_drive_rx.is_none_or(|t| t.elapsed().as_secs_f64() >= self.teleop.stream_timeout_s) {
             self.drive_active = false;
             if !stopping {
-                next_seq(Request::Stop, true);
+                // a mode change: queued in order, never superseded by a later sample
+                next_seq(Request::Stop, false);
             }
         }
         // unanswered for too long

@@ -59,8 +59,9 @@ impl Mirror for LiveView {
 impl Drop for LiveView {
     fn drop(&mut self) {
         if let Some(s) = self.server.take() {
-            // stop accepting and close the clients' connections
-            let _ = s.stop();
+            // stop accepting and close the clients' connections (dropping the
+            // shutdown handle would abort them instead)
+            s.stop().wait_blocking();
         }
     }
 }

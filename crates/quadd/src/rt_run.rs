@@ -330,6 +330,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let mut ending: Option<(f64, bool)> = None;
     let duration = scenario.duration_s;
     let mut sim_failed = false;
+    // the first cycle's time: a gamepad recording plays from it
+    let mut pad_t0: Option<u64> = None;
     // every operator command, whatever its source, goes through here (see ipc.rs: arbitration)
     let send = |op: &mut OperatorCommand, request: Request, stream: bool| -> u32 {
         *op = OperatorCommand { seq: op.seq.saturating_add(1), request };
@@ -406,12 +408,13 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             }
             last_truth = Some(s);
         }
-        let pad_driving = pad.as_ref().is_some_and(|p| p.pad.driving());
         if let Some(p) = pad.as_mut() {
             let view =
                 last_rec.map_or_else(|| crate::gamepad::View { state: State::Idle, target_height_m: stand_height }, |r| crate::gamepad::View { state: r.state, target_height_m: r.target_height_m });
             let stopping = ending.is_some();
-            p.poll(now_ns().saturating_sub(t0), view, |a, note| {
+            // a recording's clock starts with the loop's first cycle
+            let since = pad_t0.map_or(0, |t| now_ns().saturating_sub(t));
+            p.poll(since, view, |a, note| {
                 if let Some(n) = note {
                     say(opts.quiet, t, &n);
                 }
@@ -425,6 +428,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
                 }
             });
         }
+        // after the pad's poll: a press this pass already owns the stream
+        let pad_driving = pad.as_ref().is_some_and(|p| p.pad.driving());
         if let Some(hub) = hub.as_mut() {
             // while ending (sitting down) only an e-stop is taken
             hub.poll(ending.is_some(), pad_driving, |request, stream| {
@@ -434,6 +439,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             });
         }
         while let Some(rec) = mb.records.pop() {
+            pad_t0.get_or_insert(rec.time_ns);
             narrator.record(secs(rec.time_ns), &rec, &op.request, segments.last_mut());
             if let Some(h) = hub.as_mut() {
                 h.on_record(&rec);
