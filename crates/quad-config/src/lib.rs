@@ -150,6 +150,7 @@ struct RawConfig {
     homing: Homing,
     limits: Limits,
     stand: Stand,
+    walk: Walk,
     safety: Safety,
     poses: Poses,
     teleop: Teleop,
@@ -306,6 +307,32 @@ pub struct Stand {
     pub height_correction_max_m: f64,
 }
 
+/// Walking: the gaits' timing, the swing, foot placement, the velocity's rate limits.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Walk {
+    /// Peak height of a swinging foot above where it lifted off, m.
+    pub step_height_m: f64,
+    /// Trot: each diagonal pair's swing, and its stance (stance ≥ swing: both pairs never swing at once).
+    pub trot_swing_s: f64,
+    pub trot_stance_s: f64,
+    /// Crawl: one leg swings at a time; a leg's swing, and the body's shift before it.
+    pub crawl_swing_s: f64,
+    pub crawl_shift_s: f64,
+    /// How far inside the support triangle the crawl puts the centre of mass, m.
+    pub crawl_margin_m: f64,
+    /// Raibert's foot placement: touchdown ahead of the hip by half the stance
+    /// time × the commanded velocity, plus this gain (s) × (measured − commanded).
+    pub placement_gain_s: f64,
+    /// The farthest a foot is placed from its neutral point, m (the legs' reach).
+    pub max_step_m: f64,
+    /// Commanded velocity's rate limits: linear (m/s²), yaw (rad/s²).
+    pub max_accel_mps2: f64,
+    pub max_yaw_accel_rad_s2: f64,
+    /// A `stop` ends walking when every foot is this close to its neutral point, m.
+    pub stop_tolerance_m: f64,
+}
+
 /// Operator commands from outside the daemon (IPC clients, the gamepad).
 #[derive(Debug, Clone, Copy, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -392,6 +419,7 @@ pub struct RobotConfig {
     pub homing: Homing,
     pub limits: Limits,
     pub stand: Stand,
+    pub walk: Walk,
     pub safety: Safety,
     pub poses: Poses,
     pub teleop: Teleop,
@@ -466,6 +494,27 @@ impl RobotConfig {
         }
         if !(raw.teleop.stream_timeout_s.is_finite() && raw.teleop.stream_timeout_s >= 0.02 && raw.teleop.stream_timeout_s <= 2.0) {
             return Err(invalid("teleop.stream_timeout_s", format!("must be in [0.02, 2] s (a stale stream must stop the robot soon), got {}", raw.teleop.stream_timeout_s)));
+        }
+        let wk = &raw.walk;
+        for (k, v, lo, hi) in [
+            ("walk.step_height_m", wk.step_height_m, 0.005, 0.12),
+            ("walk.trot_swing_s", wk.trot_swing_s, 0.1, 1.0),
+            ("walk.trot_stance_s", wk.trot_stance_s, 0.1, 2.0),
+            ("walk.crawl_swing_s", wk.crawl_swing_s, 0.1, 2.0),
+            ("walk.crawl_shift_s", wk.crawl_shift_s, 0.05, 2.0),
+            ("walk.crawl_margin_m", wk.crawl_margin_m, 0.0, 0.1),
+            ("walk.placement_gain_s", wk.placement_gain_s, 0.0, 0.5),
+            ("walk.max_step_m", wk.max_step_m, 0.02, 0.3),
+            ("walk.max_accel_mps2", wk.max_accel_mps2, 0.5, 5.0),
+            ("walk.max_yaw_accel_rad_s2", wk.max_yaw_accel_rad_s2, 1.0, 10.0),
+            ("walk.stop_tolerance_m", wk.stop_tolerance_m, 0.002, 0.05),
+        ] {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(invalid(k, format!("must be in [{lo}, {hi}], got {v}")));
+            }
+        }
+        if wk.trot_stance_s < wk.trot_swing_s {
+            return Err(invalid("walk.trot_stance_s", format!("{} s is shorter than trot_swing_s ({} s): both diagonal pairs would swing at once", wk.trot_stance_s, wk.trot_swing_s)));
         }
         let g = &raw.gamepad;
         if !(g.dead_zone.is_finite() && (0.0..=0.5).contains(&g.dead_zone)) {
@@ -610,6 +659,7 @@ impl RobotConfig {
             homing: raw.homing,
             limits: raw.limits,
             stand: raw.stand,
+            walk: raw.walk,
             safety: raw.safety,
             poses: raw.poses,
             built_in_urdf: None,

@@ -35,6 +35,7 @@ use quad_kin::spatial::stack;
 use quad_kin::{KinError, RobotModel, Se3, Twist};
 
 use crate::estimate::Estimator;
+use crate::gait::Planner;
 use crate::io::*;
 use crate::params::{ControlParams, LegAngles};
 
@@ -110,6 +111,8 @@ enum Phase {
     },
     /// Standing at the operator's posture.
     Stand,
+    /// Walking: the gait planner owns the feet and the chassis' horizontal motion.
+    Walk,
     /// A quintic joint-space move (`stage` of the stand-up or sit-down).
     JointMove {
         t0: Nanos,
@@ -136,7 +139,7 @@ enum Phase {
 impl Phase {
     fn step(&self) -> Step {
         match self {
-            Phase::None | Phase::Hold { .. } | Phase::Stand => Step::None,
+            Phase::None | Phase::Hold { .. } | Phase::Stand | Phase::Walk => Step::None,
             Phase::StopAll { .. } => Step::StopAll,
             Phase::Knees { .. } => Step::Knees,
             Phase::Rezero { .. } => Step::Rezero,
@@ -197,6 +200,12 @@ pub struct Controller {
     // diagnostic channel
     diag_seq: u32,
     diag_waiting: Option<(u32, Nanos)>,
+    // walking
+    gait: Option<Planner>,
+    /// Which feet bear weight, as planned (the estimate's stance legs).
+    contacts: [bool; LEGS],
+    /// Swings begun, over the run.
+    lift_offs: u64,
     // counters
     limit_code: [i8; SERVOS],
     limit_code_cycles: u64,
@@ -274,6 +283,9 @@ impl Controller {
             com: Vector3::zeros(),
             diag_seq: 0,
             diag_waiting: None,
+            gait: None,
+            contacts: [true; LEGS],
+            lift_offs: 0,
             limit_code: [0; SERVOS],
             limit_code_cycles: 0,
             bus_errors: 0,
@@ -305,8 +317,9 @@ impl Controller {
         self.foot_force = [[f64::NAN; 3]; LEGS];
         self.bus_errors += input.bus_errors.iter().map(|&n| n as u64).sum::<u64>();
 
-        // estimate (the feet bear the robot in every state: it rests on its folded legs)
-        let contacts = [true; LEGS];
+        // estimate (the feet bear the robot in every state but walking: it rests
+        // on its folded legs; walking, the planned stance legs)
+        let contacts = self.contacts;
         self.est.update(input, &self.body.model, &contacts, dt, self.p.gravity_mps2, self.p.safety.battery_filter_s);
         let mut limiting = false;
         for (i, s) in input.servos.iter().enumerate() {
@@ -361,11 +374,14 @@ impl Controller {
                 self.seen_active[i] = false;
             }
         }
+        if self.phase != Phase::Walk {
+            self.contacts = [true; LEGS];
+        }
         CycleOutput { commands, diag, record: self.record(t, &contacts) }
     }
 
     fn record(&self, t: Nanos, contacts: &[bool; LEGS]) -> CycleRecord {
-        let standing_target = matches!(self.state, State::Standing | State::StandingUp | State::SittingDown);
+        let standing_target = matches!(self.state, State::Standing | State::StandingUp | State::SittingDown | State::Walking);
         CycleRecord {
             cycle: self.cycle,
             time_ns: t,
@@ -385,8 +401,7 @@ impl Controller {
             foot_force_n: self.foot_force,
             limit_code: self.limit_code,
             limit_code_cycles: self.limit_code_cycles,
-            // no gait plans a swing yet (the walking issue's)
-            lift_offs: 0,
+            lift_offs: self.lift_offs,
             bus_errors: self.bus_errors,
         }
     }
@@ -536,7 +551,7 @@ impl Controller {
                 self.start_stand_up(t);
                 Ok(())
             }
-            (Request::Stand, State::StandingUp | State::Standing) => Ok(()),
+            (Request::Stand, State::StandingUp | State::Standing | State::Walking) => Ok(()),
             (Request::Home, State::Idle) => {
                 // homed or not: a home asked for is done again (a servo swapped while idle)
                 self.state = State::Homing;
@@ -567,7 +582,7 @@ impl Controller {
                 Ok(())
             }
             (Request::Sit, State::Idle) => Ok(()),
-            (Request::Posture(pr), State::Standing) => {
+            (Request::Posture(pr), State::Standing | State::Walking) => {
                 let st = &self.p.stand;
                 let [lo, hi] = st.height_range_m;
                 let check = |what, v: Option<f64>, lower: f64, upper: f64| match v {
@@ -585,7 +600,34 @@ impl Controller {
                 g.rpy[2] = pr.yaw_rad.unwrap_or(g.rpy[2]);
                 Ok(())
             }
-            (Request::Walk { .. }, _) => Err(Refusal::NotImplemented { request: "walk" }),
+            (Request::Walk { gait, velocity }, State::Standing | State::Walking) => {
+                let m = self.p.max_velocity;
+                let names = ["vx_mps", "vy_mps", "yaw_rate_rad_s"];
+                for k in 0..3 {
+                    if !(velocity[k].is_finite() && velocity[k].abs() <= m[k]) {
+                        return Err(Refusal::OutOfBounds { what: names[k], value: velocity[k], lower: -m[k], upper: m[k] });
+                    }
+                }
+                match self.gait.as_mut() {
+                    Some(g) if self.state == State::Walking => g.command(gait, velocity),
+                    _ => {
+                        // the planner's ground frame is the standing one: the chassis over the origin
+                        let xy = nalgebra::Vector2::new(self.posture.xyz[0], self.posture.xyz[1]);
+                        let mut g = Planner::new(self.p.walk, gait, self.footprint, xy, 0.0);
+                        g.command(gait, velocity);
+                        self.gait = Some(g);
+                        self.state = State::Walking;
+                        self.phase = Phase::Walk;
+                    }
+                }
+                Ok(())
+            }
+            (Request::Stop, State::Walking) => {
+                if let Some(g) = self.gait.as_mut() {
+                    g.stop();
+                }
+                Ok(())
+            }
             (Request::Stop, State::Standing) => Ok(()),
             (r, s) => not_now(&r, s),
         }
@@ -763,6 +805,7 @@ impl Controller {
                 }
             }
             Phase::Stand => self.standing(dt),
+            Phase::Walk => self.walking(dt),
             Phase::Hold { .. } if self.stand_after_homing => {
                 // homing was the first half of a `stand`
                 self.stand_after_homing = false;
@@ -901,6 +944,61 @@ impl Controller {
         let pose = self.commanded_pose();
         let feet = self.footprint.map(|p| FootWorld { position: p, in_contact: true, ..Default::default() });
         self.foot_commands(&pose, &feet, &v, &w, &Vector3::zeros(), &Vector3::zeros())
+    }
+
+    /// Walking: the posture (height, roll, pitch, yaw offset) as standing, the
+    /// chassis' horizontal motion and the feet from the gait planner. A stop
+    /// that has brought the feet home stands, re-basing the ground frame under
+    /// the chassis (standing's frame has the chassis over its origin).
+    fn walking(&mut self, dt: f64) -> Result<[Cmd; SERVOS], FaultCause> {
+        let st = &self.p.stand;
+        let (lin, ang) = (st.posture_rate_m_s * dt, st.posture_rate_rad_s * dt);
+        let before = self.posture;
+        let g = self.posture_goal;
+        self.posture.xyz[2] = towards(before.xyz[2], g.xyz[2], lin);
+        for k in 0..3 {
+            self.posture.rpy[k] = towards(before.rpy[k], g.rpy[k], ang);
+        }
+        if self.est.height_m.is_finite() {
+            let e = self.posture.xyz[2] - self.est.height_m;
+            self.height_correction_m = (self.height_correction_m + st.height_correction_per_s * e * dt).clamp(-st.height_correction_max_m, st.height_correction_max_m);
+        }
+        // measured: the estimate's velocity in the chassis frame, and the yaw rate
+        let vb = self.est.rot.transpose() * self.est.velocity;
+        let measured = [vb.x, vb.y, self.est.rate.z];
+        let Some(planner) = self.gait.as_mut() else {
+            self.state = State::Standing;
+            self.phase = Phase::Stand;
+            return self.standing(dt);
+        };
+        let lift_offs = planner.lift_offs;
+        let out = planner.step(dt, measured, self.com.xy());
+        self.lift_offs += planner.lift_offs - lift_offs;
+        let mut pose = self.commanded_pose();
+        pose.xyz[0] = out.xy.x;
+        pose.xyz[1] = out.xy.y;
+        pose.rpy[2] += out.heading;
+        let v = Vector3::new(out.velocity_world[0], out.velocity_world[1], (self.posture.xyz[2] - before.xyz[2]) / dt);
+        let w = Vector3::new((self.posture.rpy[0] - before.rpy[0]) / dt, (self.posture.rpy[1] - before.rpy[1]) / dt, (self.posture.rpy[2] - before.rpy[2]) / dt + out.velocity_world[2]);
+        self.contacts = out.feet.map(|f| f.in_contact);
+        let cmds = self.foot_commands(&pose, &out.feet, &v, &w, &Vector3::zeros(), &Vector3::zeros())?;
+        if out.done {
+            // standing again: the ground frame moves under the chassis, turned by the heading walked
+            let (c, s) = (out.heading.cos(), out.heading.sin());
+            for (f, p) in self.footprint.iter_mut().zip(&out.feet) {
+                let d = p.position - Vector3::new(out.xy.x, out.xy.y, 0.0);
+                *f = Vector3::new(c * d.x + s * d.y, -s * d.x + c * d.y, d.z);
+            }
+            self.posture.xyz[0] = 0.0;
+            self.posture.xyz[1] = 0.0;
+            self.posture_goal.xyz[0] = 0.0;
+            self.posture_goal.xyz[1] = 0.0;
+            self.gait = None;
+            self.contacts = [true; LEGS];
+            self.state = State::Standing;
+            self.phase = Phase::Stand;
+        }
+        Ok(cmds)
     }
 
     /// Foot-space commands: the chassis at `pose` (ground frame) moving with

@@ -45,7 +45,7 @@ pub struct PostureRequest {
     pub yaw_rad: Option<f64>,
 }
 
-/// Gaits (walking comes with the walking issue; the names are reserved here).
+/// Gaits (see `gait.rs`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Gait {
     #[default]
@@ -185,6 +185,8 @@ pub enum State {
     Fault,
     /// Damping, latched until `clear`.
     Estop,
+    /// Walking (from standing; a `stop` stands again).
+    Walking,
 }
 
 impl State {
@@ -198,9 +200,11 @@ impl State {
             State::SittingDown => "sitting_down",
             State::Fault => "fault",
             State::Estop => "estop",
+            State::Walking => "walking",
         }
     }
-    pub const ALL: [State; 8] = [State::Idle, State::Homing, State::Folded, State::StandingUp, State::Standing, State::SittingDown, State::Fault, State::Estop];
+    /// In code order (logs store the index): new states go at the end.
+    pub const ALL: [State; 9] = [State::Idle, State::Homing, State::Folded, State::StandingUp, State::Standing, State::SittingDown, State::Fault, State::Estop, State::Walking];
 }
 
 impl fmt::Display for State {

@@ -7,7 +7,7 @@
 //! Inside a cycle, a fixed chain of stages: estimate ([`estimate`]: joints →
 //! feet by FK, attitude from the IMU, height and velocity from the stance legs
 //! fused with the IMU) → safety checks → state machine (idle, homing, folded,
-//! standing up, standing, sitting down, fault, estop) → plan (chassis pose,
+//! standing up, standing, walking, sitting down, fault, estop) → plan (chassis pose,
 //! twist and wrench, feet targets; or joint-space moves) → quad-dyn's body math
 //! (IK, inverse Jacobian, feed-forward torques) → limits → servo commands.
 //!
@@ -20,6 +20,7 @@
 
 pub mod controller;
 pub mod estimate;
+pub mod gait;
 pub mod io;
 pub mod params;
 pub mod testing;

@@ -58,6 +58,9 @@ pub struct ControlParams {
     /// Joint-space moves' rate bound, rad/s.
     pub deploy_velocity_rad_s: f64,
     pub stand: Stand,
+    pub walk: quad_config::Walk,
+    /// Commanded velocities beyond are clamped: vx, vy (m/s), yaw rate (rad/s).
+    pub max_velocity: [f64; 3],
     pub safety: Safety,
     /// Chassis origin above the ground when it rests on its belly (half the URDF's box), m.
     pub belly_height_m: f64,
@@ -117,6 +120,8 @@ impl ControlParams {
             home,
             deploy_velocity_rad_s: cfg.poses.deploy_velocity_limit_turns_per_s * TAU,
             stand: cfg.stand.clone(),
+            walk: cfg.walk,
+            max_velocity: cfg.teleop.max_velocity,
             safety: cfg.safety.clone(),
             belly_height_m,
             imu_available: true,

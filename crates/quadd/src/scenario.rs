@@ -251,7 +251,7 @@ impl Scenario {
                         }
                         Request::Walk { gait, velocity }
                     }
-                    other => return Err(at("do", format!("`{other}`: expected stand, sit, posture, walk, stop, estop or clear"))),
+                    other => return Err(at("do", format!("`{other}`: expected stand, sit, home, posture, walk, stop, estop or clear"))),
                 };
                 if !matches!(request, Request::Posture(_) | Request::Walk { .. }) {
                     only(&[])?;

@@ -1,0 +1,381 @@
+//! Gaits: where each foot is, and whether it bears weight, cycle by cycle,
+//! for a commanded chassis twist (vx, vy in the chassis frame, yaw rate).
+//!
+//! The planner works in the ground frame the robot stood up in: the chassis'
+//! horizontal position and heading advance at the (rate-limited) commanded
+//! velocity; a foot in stance stays where it landed; a foot in swing flies
+//! from where it lifted off to its touchdown point along a path smooth in
+//! position and velocity at both ends (horizontal: a quintic in time; height:
+//! `h·64·τ³(1−τ)³`, zero rate at lift-off and touchdown, peak `h` mid-swing).
+//!
+//! **Foot placement** (Raibert): a foot lands at its hip's neutral point as
+//! predicted for the touchdown time, plus half the stance time × the hip's
+//! commanded velocity (the chassis' plus the yaw rate's at that hip), plus
+//! `placement_gain_s` × (measured − commanded velocity); never more than
+//! `max_step_m` from the neutral point. The target is recomputed every
+//! cycle of the swing, so a changing command bends the swing smoothly.
+//!
+//! **Trot**: diagonal pairs alternate, each swinging `trot_swing_s` out of a
+//! cycle of `trot_swing_s + trot_stance_s`. **Crawl**: one leg at a time; before
+//! each swing the chassis shifts (over `crawl_shift_s`) so that the centre of
+//! mass lies inside the other three feet's triangle, `crawl_margin_m` from its
+//! nearest edge. Which leg steps next is chosen by the stability margins: of the
+//! legs but the last one, the one whose lifting leaves the centre of mass
+//! with the largest margin in the remaining triangle, plus how far that foot lags
+//! behind its touchdown point (a lagging foot needs the step most).
+//!
+//! A `stop` brings the velocity to zero at the configured deceleration and
+//! steps on until every foot is within `stop_tolerance_m` of its neutral
+//! point; the planner then says it is done, with all four feet down.
+
+use nalgebra::{Vector2, Vector3};
+use quad_config::{LEGS, Walk};
+use quad_kin::chassis::FootWorld;
+
+use crate::io::Gait;
+
+/// A swinging foot.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Swing {
+    from: Vector3<f64>,
+    elapsed: f64,
+    duration: f64,
+}
+
+/// The crawl's schedule: shifting the body before `leg` swings, or swinging it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum CrawlStep {
+    Shift { leg: usize, elapsed: f64, from: Vector2<f64>, to: Vector2<f64> },
+    Swing { leg: usize },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Planner {
+    p: Walk,
+    gait: Gait,
+    /// A gait asked for, taken when all four feet are down.
+    next_gait: Option<Gait>,
+    /// The trot's clock: a fraction of its cycle.
+    phase: f64,
+    crawl: CrawlStep,
+    last_crawl_leg: Option<usize>,
+    /// Chassis origin (x, y) and heading in the ground frame (the crawl's shift excluded).
+    pub xy: Vector2<f64>,
+    pub heading: f64,
+    /// The crawl's body shift, ground frame.
+    shift: Vector2<f64>,
+    /// The rate-limited velocity (vx, vy in the chassis frame, yaw rate), and its target.
+    pub velocity: [f64; 3],
+    target: [f64; 3],
+    stopping: bool,
+    feet: [Vector3<f64>; LEGS],
+    /// Each foot's neutral point: relative to the chassis origin, in the heading frame.
+    neutral: [Vector3<f64>; LEGS],
+    swing: [Option<Swing>; LEGS],
+    /// Diagonal pairs (trot): the legs with `pair[l] == 0` swing first.
+    pair: [u8; LEGS],
+    /// A pair whose turn came while the other was still in the air.
+    pending: [bool; 2],
+    /// The trot's first cycle: the first pair lifts at once.
+    fresh: bool,
+    pub lift_offs: u64,
+}
+
+/// One cycle's plan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GaitOut {
+    /// Chassis origin (x, y) and heading in the ground frame, the crawl's shift included.
+    pub xy: Vector2<f64>,
+    pub heading: f64,
+    /// World-axis velocity of the chassis origin (x, y) and the yaw rate.
+    pub velocity_world: [f64; 3],
+    pub feet: [FootWorld; LEGS],
+    /// A stop asked for is complete: every foot down at its neutral point.
+    pub done: bool,
+}
+
+fn rot2(a: f64) -> nalgebra::Matrix2<f64> {
+    nalgebra::Matrix2::new(a.cos(), -a.sin(), a.sin(), a.cos())
+}
+
+fn towards(x: f64, goal: f64, step: f64) -> f64 {
+    if (goal - x).abs() <= step { goal } else { x + step * (goal - x).signum() }
+}
+
+/// The quintic 0 → 1 over τ ∈ [0, 1] and its rate (per unit τ).
+fn quintic(t: f64) -> (f64, f64) {
+    let t = t.clamp(0.0, 1.0);
+    (t * t * t * (10.0 - 15.0 * t + 6.0 * t * t), 30.0 * t * t * (1.0 - t) * (1.0 - t))
+}
+
+/// Distance from `p` to the nearest edge of triangle `t` (negative outside).
+fn triangle_margin(p: Vector2<f64>, t: [Vector2<f64>; 3]) -> f64 {
+    let area2 = (t[1] - t[0]).perp(&(t[2] - t[0]));
+    let s = area2.signum();
+    (0..3)
+        .map(|k| {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            let e = b - a;
+            let n = e.norm();
+            if n < 1e-9 { f64::NEG_INFINITY } else { s * e.perp(&(p - a)) / n }
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+impl Planner {
+    /// Starts from standing: the feet where they are (ground frame), the chassis
+    /// at `xy` with `heading`; neutral points are where the feet stand now.
+    pub fn new(p: Walk, gait: Gait, feet: [Vector3<f64>; LEGS], xy: Vector2<f64>, heading: f64) -> Planner {
+        let back = rot2(-heading);
+        let neutral = feet.map(|f| {
+            let h = back * (f.xy() - xy);
+            Vector3::new(h.x, h.y, f.z)
+        });
+        // diagonal pairs: a leg and the one across both axes from it
+        let mut pair = [1u8; LEGS];
+        pair[0] = 0;
+        if let Some(d) = (1..LEGS).find(|&l| neutral[l].x.signum() != neutral[0].x.signum() && neutral[l].y.signum() != neutral[0].y.signum()) {
+            pair[d] = 0;
+        }
+        Planner {
+            p,
+            gait,
+            next_gait: None,
+            phase: 0.0,
+            crawl: CrawlStep::Swing { leg: usize::MAX },
+            last_crawl_leg: None,
+            xy,
+            heading,
+            shift: Vector2::zeros(),
+            velocity: [0.0; 3],
+            target: [0.0; 3],
+            stopping: false,
+            feet,
+            neutral,
+            swing: [None; LEGS],
+            pair,
+            pending: [false; 2],
+            fresh: true,
+            lift_offs: 0,
+        }
+    }
+
+    pub fn gait(&self) -> Gait {
+        self.gait
+    }
+
+    /// A new velocity (already bounded) and gait; walking goes on.
+    pub fn command(&mut self, gait: Gait, velocity: [f64; 3]) {
+        self.target = velocity;
+        self.stopping = false;
+        if gait != self.gait {
+            self.next_gait = Some(gait);
+        }
+    }
+
+    /// Slow to a stop and bring the feet under the body.
+    pub fn stop(&mut self) {
+        self.target = [0.0; 3];
+        self.stopping = true;
+    }
+
+    pub fn stopping(&self) -> bool {
+        self.stopping
+    }
+
+    /// Which feet bear weight now.
+    pub fn contacts(&self) -> [bool; LEGS] {
+        std::array::from_fn(|l| self.swing[l].is_none())
+    }
+
+    pub fn feet(&self) -> [Vector3<f64>; LEGS] {
+        self.feet
+    }
+
+    fn stance_s(&self) -> f64 {
+        match self.gait {
+            Gait::Trot => self.p.trot_stance_s,
+            // the other three legs' shifts and swings
+            Gait::Crawl => 3.0 * (self.p.crawl_swing_s + self.p.crawl_shift_s) + self.p.crawl_shift_s,
+        }
+    }
+
+    /// Where leg `l` should land, `remaining` s from now.
+    fn touchdown(&self, l: usize, remaining: f64, measured: [f64; 3]) -> Vector3<f64> {
+        let v = self.velocity;
+        let r = rot2(self.heading);
+        let heading_td = self.heading + v[2] * remaining;
+        let xy_td = self.xy + r * Vector2::new(v[0], v[1]) * remaining;
+        let n = self.neutral[l];
+        let hip_td = xy_td + rot2(heading_td) * n.xy();
+        // the hip's velocity: the chassis' plus the yaw rate's at the hip
+        let rn = rot2(heading_td) * n.xy();
+        let v_hip = r * Vector2::new(v[0], v[1]) + v[2] * Vector2::new(-rn.y, rn.x);
+        let err = r * Vector2::new(measured[0] - v[0], measured[1] - v[1]);
+        let mut d = 0.5 * self.stance_s() * v_hip + self.p.placement_gain_s * err;
+        if d.norm() > self.p.max_step_m {
+            d *= self.p.max_step_m / d.norm();
+        }
+        let p = hip_td + d;
+        Vector3::new(p.x, p.y, n.z)
+    }
+
+    fn lift(&mut self, l: usize, duration: f64) {
+        self.swing[l] = Some(Swing { from: self.feet[l], elapsed: 0.0, duration });
+        self.lift_offs += 1;
+    }
+
+    /// Stopping, nothing moving, every foot down within the stop tolerance of its neutral point.
+    fn feet_home(&self) -> bool {
+        let r = rot2(self.heading);
+        self.stopping
+            && self.velocity.iter().all(|v| v.abs() < 1e-6)
+            && (0..LEGS).all(|l| self.swing[l].is_none() && (self.feet[l].xy() - (self.xy + r * self.neutral[l].xy())).norm() <= self.p.stop_tolerance_m)
+    }
+
+    /// One cycle of `dt` s; `measured`: the estimated velocity (vx, vy in the
+    /// chassis frame, yaw rate); `com`: the centre of mass's offset from the
+    /// chassis origin, horizontal, in the heading frame.
+    pub fn step(&mut self, dt: f64, measured: [f64; 3], com: Vector2<f64>) -> GaitOut {
+        // the velocity, rate-limited
+        let (a, aw) = (self.p.max_accel_mps2 * dt, self.p.max_yaw_accel_rad_s2 * dt);
+        self.velocity = [towards(self.velocity[0], self.target[0], a), towards(self.velocity[1], self.target[1], a), towards(self.velocity[2], self.target[2], aw)];
+        let v = self.velocity;
+        let r = rot2(self.heading);
+        let vw = r * Vector2::new(v[0], v[1]);
+        self.xy += vw * dt;
+        self.heading += v[2] * dt;
+
+        // swings advance; those that end touch down where they were headed
+        for l in 0..LEGS {
+            if let Some(s) = self.swing[l].as_mut() {
+                s.elapsed += dt;
+                // (a tolerance: a swing of n periods ends on its n-th cycle despite rounding)
+                if s.elapsed >= s.duration - 1e-9 {
+                    self.feet[l] = self.touchdown(l, 0.0, measured);
+                    self.swing[l] = None;
+                }
+            }
+        }
+        let all_down = self.swing.iter().all(Option::is_none);
+        let mut done = false;
+        if all_down && self.feet_home() {
+            // stopped with the feet home: the crawl's shift goes back over the body
+            let k = (dt / self.p.crawl_shift_s).min(1.0);
+            self.shift *= 1.0 - k;
+            if self.shift.norm() < 1e-3 {
+                self.shift = Vector2::zeros();
+                done = true;
+            }
+        } else {
+            if all_down && let Some(g) = self.next_gait.take() {
+                self.gait = g;
+                self.phase = 0.0;
+                self.fresh = true;
+                self.pending = [false; 2];
+                self.crawl = CrawlStep::Swing { leg: usize::MAX };
+            }
+            match self.gait {
+                Gait::Trot => self.trot(dt),
+                Gait::Crawl => self.crawl(dt, com),
+            }
+        }
+
+        // the swinging feet's positions and velocities this cycle
+        let mut feet = [FootWorld::default(); LEGS];
+        for l in 0..LEGS {
+            feet[l] = match self.swing[l] {
+                None => FootWorld { position: self.feet[l], in_contact: true, ..Default::default() },
+                Some(s) => {
+                    let tau = (s.elapsed / s.duration).clamp(0.0, 1.0);
+                    let to = self.touchdown(l, s.duration - s.elapsed, measured);
+                    let (k, kd) = quintic(tau);
+                    let h = self.p.step_height_m;
+                    let lift = h * 64.0 * tau.powi(3) * (1.0 - tau).powi(3);
+                    let lift_d = h * 64.0 * 3.0 * tau.powi(2) * (1.0 - tau).powi(2) * (1.0 - 2.0 * tau);
+                    let pos = s.from + k * (to - s.from) + Vector3::new(0.0, 0.0, lift);
+                    let vel = (kd * (to - s.from) + Vector3::new(0.0, 0.0, lift_d)) / s.duration;
+                    FootWorld { position: pos, velocity: vel, in_contact: false, ..Default::default() }
+                }
+            };
+        }
+        GaitOut { xy: self.xy + self.shift, heading: self.heading, velocity_world: [vw.x, vw.y, v[2]], feet, done }
+    }
+
+    fn trot(&mut self, dt: f64) {
+        let cycle = self.p.trot_swing_s + self.p.trot_stance_s;
+        let before = self.phase;
+        self.phase = (self.phase + dt / cycle).fract();
+        // a pair lifts off when the clock passes its start (pair 0 at 0, pair 1 at ½)
+        let now = self.phase;
+        let passed = |start: f64| (now - start).rem_euclid(1.0) < (before - start).rem_euclid(1.0);
+        if self.fresh {
+            self.fresh = false;
+            self.pending[0] = true;
+        }
+        for pair in 0..2u8 {
+            if passed(pair as f64 * 0.5) {
+                self.pending[pair as usize] = true;
+            }
+            // never both pairs in the air: a turn waits for the other pair's touchdown
+            let other_up = (0..LEGS).any(|l| self.pair[l] != pair && self.swing[l].is_some());
+            if self.pending[pair as usize] && !other_up {
+                self.pending[pair as usize] = false;
+                let pairs = self.pair;
+                for l in (0..LEGS).filter(|&l| pairs[l] == pair) {
+                    self.lift(l, self.p.trot_swing_s);
+                }
+            }
+        }
+        // the shift is the crawl's: a trot brings it back to zero
+        let k = (dt / self.p.trot_swing_s).min(1.0);
+        self.shift *= 1.0 - k;
+    }
+
+    fn crawl(&mut self, dt: f64, com: Vector2<f64>) {
+        match self.crawl {
+            CrawlStep::Swing { leg } => {
+                if leg < LEGS && self.swing[leg].is_some() {
+                    return;
+                }
+                // the swing is over (or none began): choose the next leg and shift for it
+                let r = rot2(self.heading);
+                let com_w = self.xy + self.shift + r * com;
+                let mut best: Option<(f64, usize, Vector2<f64>)> = None;
+                for l in (0..LEGS).filter(|&l| Some(l) != self.last_crawl_leg) {
+                    let others: Vec<Vector2<f64>> = (0..LEGS).filter(|&o| o != l).map(|o| self.feet[o].xy()).collect();
+                    let tri = [others[0], others[1], others[2]];
+                    let margin = triangle_margin(com_w, tri);
+                    let lag = (self.touchdown(l, self.p.crawl_swing_s + self.p.crawl_shift_s, [self.velocity[0], self.velocity[1], self.velocity[2]]).xy() - self.feet[l].xy()).norm();
+                    let score = margin + lag;
+                    // the shift that puts the centre of mass `crawl_margin_m` inside the triangle
+                    let centroid = (tri[0] + tri[1] + tri[2]) / 3.0;
+                    let mut to = self.shift;
+                    let mut k = 0.0;
+                    while triangle_margin(self.xy + to + r * com, tri) < self.p.crawl_margin_m && k < 1.0 {
+                        k += 0.05;
+                        to = self.shift + k * (centroid - com_w);
+                    }
+                    if best.is_none_or(|b| score > b.0) {
+                        best = Some((score, l, to));
+                    }
+                }
+                if let Some((_, leg, to)) = best {
+                    self.crawl = CrawlStep::Shift { leg, elapsed: 0.0, from: self.shift, to };
+                }
+            }
+            CrawlStep::Shift { leg, elapsed, from, to } => {
+                let e = elapsed + dt;
+                let (k, _) = quintic(e / self.p.crawl_shift_s);
+                self.shift = from + k * (to - from);
+                if e >= self.p.crawl_shift_s {
+                    self.crawl = CrawlStep::Swing { leg };
+                    self.last_crawl_leg = Some(leg);
+                    self.lift(leg, self.p.crawl_swing_s);
+                } else {
+                    self.crawl = CrawlStep::Shift { leg, elapsed: e, from, to };
+                }
+            }
+        }
+    }
+}
