@@ -121,10 +121,11 @@ fn the_deadman_its_release_and_the_device_lost_stop_walking_and_keep_standing() 
     assert!((at(STOP, 0).3 - 6.0).abs() < 0.01 && (at(STOP, 1).3 - 7.0).abs() < 0.01, "{cmds:?}");
     // found again at 7.5 s with the sticks moving but the deadman not pressed again: no walk
     assert!(!cmds.iter().any(|c| c.1 == WALK && c.3 > 7.0), "{cmds:?}");
-    // walking stopped, standing stayed
-    for t in [5.5, 6.2, 7.2, 8.4] {
-        assert_eq!(state_at(&f, t), "standing", "at {t} s");
-    }
+    // walking while RB is held; after the loss's stop the feet step home and it stands
+    assert_eq!(state_at(&f, 5.5), "walking");
+    let stood = v["transitions"].as_array().unwrap().iter().find(|t| t["from"] == "walking" && t["to"] == "standing").expect("stood after walking");
+    assert!((7.0..8.5).contains(&stood["t"].as_f64().unwrap()), "{stood}");
+    assert_eq!(state_at(&f, 8.4), "standing");
     assert!((at(ESTOP, 0).3 - 8.5).abs() < 0.01);
     assert_eq!(state_at(&f, 8.6), "estop");
     assert_eq!(state_at(&f, 9.2), "idle");

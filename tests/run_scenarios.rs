@@ -170,9 +170,9 @@ fn an_estop_latches_until_clear() {
 }
 
 #[test]
-fn walk_is_refused_until_walking_exists_and_posture_is_refused_while_idle() {
+fn walk_and_posture_are_refused_while_idle() {
     let v = run("refusals", "duration = 1.0\n[[at]]\nt = 0.2\ndo = \"walk\"\nvelocity = [0.2, 0.0, 0.0]\n[[at]]\nt = 0.4\ndo = \"posture\"\nheight = 0.27\n");
-    assert!(seg(&v, 0.2)["command"].as_str().unwrap().contains("not implemented"), "{}", seg(&v, 0.2));
+    assert!(seg(&v, 0.2)["command"].as_str().unwrap().contains("not allowed while idle"), "{}", seg(&v, 0.2));
     assert!(seg(&v, 0.4)["command"].as_str().unwrap().contains("not allowed while idle"), "{}", seg(&v, 0.4));
     assert_eq!(v["final_state"], "idle");
     assert!(v["first_motion_t"].is_null());

@@ -126,7 +126,7 @@ fn commands_reach_the_cycle_validated_clamped_acknowledged_and_logged() {
     assert!(!ok && text.contains("not a finite number"), "{text}");
     // refused by the controller, with its reason
     let (ok, text) = ctl(&inst, &["walk", "trot", "0.9", "0", "0"]);
-    assert!(!ok && text.contains("not implemented"), "{text}");
+    assert!(!ok && text.contains("not allowed while homing"), "walking starts from standing: {text}");
     // a velocity stream beyond the bounds: clamped, then stale → stop
     let (ok, text) = ctl(&inst, &["drive", "0.9", "-0.1", "3.0", "--seconds", "0.4"]);
     assert!(ok, "{text}");

@@ -53,8 +53,12 @@ enum CrawlStep {
 pub struct Planner {
     p: Walk,
     gait: Gait,
-    /// A gait asked for, taken when all four feet are down.
+    /// A gait asked for: taken when all four feet are down, once the old gait
+    /// has walked a whole cycle at the new command (its feet then stand where
+    /// the new gait's would).
     next_gait: Option<Gait>,
+    /// Time walked at the new command since the gait was asked for, s.
+    switch_walked_s: f64,
     /// The trot's clock: a fraction of its cycle.
     phase: f64,
     crawl: CrawlStep,
@@ -141,6 +145,7 @@ impl Planner {
             p,
             gait,
             next_gait: None,
+            switch_walked_s: 0.0,
             phase: 0.0,
             crawl: CrawlStep::Swing { leg: usize::MAX },
             last_crawl_leg: None,
@@ -170,13 +175,21 @@ impl Planner {
         self.stopping = false;
         if gait != self.gait {
             self.next_gait = Some(gait);
+            self.switch_walked_s = 0.0;
+        } else {
+            self.next_gait = None;
         }
     }
 
-    /// Slow to a stop and bring the feet under the body.
+    /// Slow to a stop and bring the feet under the body. A crawl stops by
+    /// trotting in place: its long strides leave the feet far from home, and a
+    /// trot's diagonal steps bring them back in a cycle.
     pub fn stop(&mut self) {
         self.target = [0.0; 3];
         self.stopping = true;
+        if self.gait == Gait::Crawl {
+            self.next_gait = Some(Gait::Trot);
+        }
     }
 
     pub fn stopping(&self) -> bool {
@@ -268,7 +281,19 @@ impl Planner {
                 done = true;
             }
         } else {
-            if all_down && let Some(g) = self.next_gait.take() {
+            if self.next_gait.is_some() && self.velocity == self.target {
+                self.switch_walked_s += dt;
+            }
+            let cycle = match self.gait {
+                Gait::Trot => self.p.trot_swing_s + self.p.trot_stance_s,
+                Gait::Crawl => 4.0 * (self.p.crawl_swing_s + self.p.crawl_shift_s),
+            };
+            // to the trot at once; to the crawl after a whole trot cycle at the crawl's (slow) command
+            let ready = self.next_gait == Some(Gait::Trot) || self.switch_walked_s >= cycle;
+            if all_down
+                && ready
+                && let Some(g) = self.next_gait.take()
+            {
                 self.gait = g;
                 self.phase = 0.0;
                 self.fresh = true;
@@ -342,12 +367,27 @@ impl Planner {
                 let r = rot2(self.heading);
                 let com_w = self.xy + self.shift + r * com;
                 let mut best: Option<(f64, usize, Vector2<f64>)> = None;
-                for l in (0..LEGS).filter(|&l| Some(l) != self.last_crawl_leg) {
-                    let others: Vec<Vector2<f64>> = (0..LEGS).filter(|&o| o != l).map(|o| self.feet[o].xy()).collect();
-                    let tri = [others[0], others[1], others[2]];
+                let v = self.velocity;
+                let lag = |l: usize| (self.touchdown(l, self.p.crawl_swing_s + self.p.crawl_shift_s, v).xy() - self.feet[l].xy()).norm();
+                // a foot already where it would land needs no step
+                // (no allocation: the cycle allocates nothing)
+                let mut needs = [false; LEGS];
+                for (l, n) in needs.iter_mut().enumerate() {
+                    *n = Some(l) != self.last_crawl_leg && lag(l) > self.p.stop_tolerance_m;
+                }
+                if !needs.contains(&true) {
+                    // only the leg that just stepped lags (a stop's last step): it steps again
+                    for (l, n) in needs.iter_mut().enumerate() {
+                        *n = lag(l) > self.p.stop_tolerance_m;
+                    }
+                }
+                for l in (0..LEGS).filter(|&l| needs[l]) {
+                    let mut tri = [Vector2::zeros(); 3];
+                    for (k, o) in (0..LEGS).filter(|&o| o != l).enumerate() {
+                        tri[k] = self.feet[o].xy();
+                    }
                     let margin = triangle_margin(com_w, tri);
-                    let lag = (self.touchdown(l, self.p.crawl_swing_s + self.p.crawl_shift_s, [self.velocity[0], self.velocity[1], self.velocity[2]]).xy() - self.feet[l].xy()).norm();
-                    let score = margin + lag;
+                    let score = margin + lag(l);
                     // the shift that puts the centre of mass `crawl_margin_m` inside the triangle
                     let centroid = (tri[0] + tri[1] + tri[2]) / 3.0;
                     let mut to = self.shift;

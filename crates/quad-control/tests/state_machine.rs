@@ -194,6 +194,7 @@ fn every_transition_and_guard() {
     let expect = |s: State, r: &Request| -> (bool, State) {
         match (s, r) {
             (_, Request::Estop) => (true, Estop),
+            (Standing, Request::Walk { .. }) => (true, Walking),
             (_, Request::Walk { .. }) => (false, s),
             (Idle, Request::Stand) => (true, Homing),
             (Idle, Request::Sit) => (true, Idle),
@@ -318,6 +319,39 @@ fn home_ends_folded_and_held_and_sit_stops_the_servos() {
     p.command(Request::Home);
     p.until(&mut c, State::Folded, 10.0);
     assert_eq!(p.run(&mut c, 0.5).record.state, State::Folded);
+}
+
+#[test]
+fn walking_from_standing_its_guards_and_a_stop_that_stands_again() {
+    let (mut c, mut p) = standing();
+    // beyond teleop.max_velocity (0.5 m/s), or not a number: refused, still standing
+    for v in [[0.6, 0.0, 0.0], [0.0, f64::NAN, 0.0], [0.0, 0.0, -1.5]] {
+        p.command(Request::Walk { gait: Gait::Trot, velocity: v });
+        let out = p.cycle(&mut c);
+        assert!(matches!(result(&out), CommandResult::Refused(Refusal::OutOfBounds { .. })), "{v:?}: {:?}", result(&out));
+        assert_eq!(out.record.state, State::Standing);
+    }
+    p.command(Request::Walk { gait: Gait::Trot, velocity: [0.2, 0.0, 0.0] });
+    assert_eq!(p.cycle(&mut c).record.state, State::Walking);
+    let out = p.run(&mut c, 1.0);
+    // a trot: feet lift off, two at a time, and every command is finite
+    assert!(out.record.lift_offs >= 6, "{}", out.record.lift_offs);
+    assert!(out.record.q_cmd_rad.iter().all(|q| q.is_finite()));
+    // sitting down needs a stop first
+    p.command(Request::Sit);
+    let out = p.cycle(&mut c);
+    assert!(matches!(result(&out), CommandResult::Refused(_)) && out.record.state == State::Walking);
+    p.command(Request::Stop);
+    assert_eq!(result(&p.cycle(&mut c)), CommandResult::Accepted);
+    let out = p.until(&mut c, State::Standing, 3.0);
+    assert_eq!(out.record.state, State::Standing, "a stop steps the feet home and stands");
+    let lifted = out.record.lift_offs;
+    assert_eq!(p.run(&mut c, 0.5).record.lift_offs, lifted, "standing: no more steps");
+    // and an e-stop while walking wins
+    p.command(Request::Walk { gait: Gait::Crawl, velocity: [0.05, 0.0, 0.0] });
+    p.run(&mut c, 0.5);
+    p.command(Request::Estop);
+    assert_eq!(p.cycle(&mut c).record.state, State::Estop);
 }
 
 #[test]
@@ -460,13 +494,19 @@ fn a_cycle_allocates_nothing() {
     let mut c = controller();
     let mut p = Plant::new(&c);
     p.command(Request::Stand);
-    let mut inputs = Vec::with_capacity(4000);
-    for _ in 0..4000 {
+    let mut inputs = Vec::with_capacity(6000);
+    for k in 0..6000 {
+        // then a trot, and a crawl
+        if k == 4000 {
+            p.command(Request::Walk { gait: Gait::Trot, velocity: [0.2, 0.0, 0.2] });
+        } else if k == 5000 {
+            p.command(Request::Walk { gait: Gait::Crawl, velocity: [0.05, 0.0, 0.0] });
+        }
         inputs.push(p.input());
         p.cycle(&mut c);
     }
-    assert_eq!(c.state(), State::Standing);
-    // replay through homing, the stand-up and standing, counting allocations
+    assert_eq!(c.state(), State::Walking);
+    // replay through homing, the stand-up, standing and walking, counting allocations
     let mut fresh = controller();
     ALLOCS.store(0, Ordering::Relaxed);
     COUNTED.with(|f| f.set(true));
@@ -475,7 +515,7 @@ fn a_cycle_allocates_nothing() {
     }
     COUNTED.with(|f| f.set(false));
     assert_eq!(ALLOCS.load(Ordering::Relaxed), 0);
-    assert_eq!(fresh.state(), State::Standing);
+    assert_eq!(fresh.state(), State::Walking);
 }
 
 #[test]

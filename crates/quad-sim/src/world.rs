@@ -141,10 +141,10 @@ impl RobotWorld {
         let mut colliders = ColliderSet::new();
         let mut multibody_joints = MultibodyJointSet::new();
 
-        // ground
+        // ground: 200 m square, room for a minute's walk at 1 m/s in any direction
         let ground_body = bodies.insert(RigidBodyBuilder::fixed().rotation(Vec3::new(0.0, setup.ground_tilt_rad as f32, 0.0)));
         let ground = colliders.insert_with_parent(
-            ColliderBuilder::cuboid(20.0, 20.0, 0.5).translation(Vec3::new(0.0, 0.0, -0.5)).friction(setup.friction as f32).friction_combine_rule(CoefficientCombineRule::Min).restitution(0.0),
+            ColliderBuilder::cuboid(100.0, 100.0, 0.5).translation(Vec3::new(0.0, 0.0, -0.5)).friction(setup.friction as f32).friction_combine_rule(CoefficientCombineRule::Min).restitution(0.0),
             ground_body,
             &mut bodies,
         );

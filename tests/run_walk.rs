@@ -1,0 +1,136 @@
+//! Walking on the simulated robot, scored by the simulator's truth (the
+//! summary's `truth_start`/`truth_end`, `yaw_change_rad`, `fell`, `steps`),
+//! which the controller never sees: `quadd run --sim --lockstep` with the
+//! issue's scenarios — a 60 s trot at 0.5 m/s, a 30 s crawl at 0.1 m/s,
+//! turning in place, walking sideways, a crawl becoming a trot without
+//! stopping, a push while trotting — each ending with a `stop` that stands.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use serde_json::Value;
+
+fn dir() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("quadd-walk-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Runs a scenario; its summary, checked for what every walk must hold:
+/// no frame outside the limits, no fault, no fall.
+fn run(name: &str, scenario: &str) -> Value {
+    let d = dir();
+    let (file, out) = (d.join(format!("{name}.toml")), d.join(format!("{name}.json")));
+    std::fs::write(&file, scenario).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_quadd"))
+        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+        .args(["run", "--sim", "--lockstep", "--quiet", "--scenario"])
+        .arg(&file)
+        .arg("--summary-json")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(v["limits_violated"], 0, "{name}: {}", v["first_violation"]);
+    assert_eq!(v["faults"].as_array().unwrap().len(), 0, "{name}: {}", v["faults"]);
+    assert_eq!(v["fell"], false, "{name}: fell at {}", v["fell_at"]);
+    v
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+fn seg(v: &Value, t0: f64) -> &Value {
+    v["segments"].as_array().unwrap().iter().find(|s| (f(&s["t0"]) - t0).abs() < 1e-9).unwrap_or_else(|| panic!("no segment at {t0}"))
+}
+
+/// (forward, sideways) travel of a segment in its starting heading, m.
+fn travel(s: &Value) -> (f64, f64) {
+    let (a, b) = (&s["truth_start"], &s["truth_end"]);
+    let (dx, dy, yaw) = (f(&b[0]) - f(&a[0]), f(&b[1]) - f(&a[1]), f(&a[5]));
+    (dx * yaw.cos() + dy * yaw.sin(), -dx * yaw.sin() + dy * yaw.cos())
+}
+
+fn walk(t: f64, gait: &str, v: [f64; 3]) -> String {
+    format!("[[at]]\nt = {t}\ndo = \"walk\"\ngait = \"{gait}\"\nvelocity = [{}, {}, {}]\n", v[0], v[1], v[2])
+}
+
+fn stop(t: f64) -> String {
+    format!("[[at]]\nt = {t}\ndo = \"stop\"\n")
+}
+
+const STAND: &str = "[[at]]\nt = 0.5\ndo = \"stand\"\n";
+
+/// Walking ends standing, the feet back under the body.
+fn stands_at_the_end(v: &Value) {
+    assert_eq!(v["final_state"], "standing", "{}", v["transitions"]);
+    let to: Vec<&str> = v["transitions"].as_array().unwrap().iter().map(|t| t["to"].as_str().unwrap()).collect();
+    assert_eq!(&to[..], ["homing", "folded", "standing_up", "standing", "walking", "standing"]);
+}
+
+#[test]
+fn a_trot_at_half_a_metre_per_second_for_a_minute() {
+    let v = run("trot", &format!("duration = 72.0\n{STAND}{}{}", walk(5.0, "trot", [0.5, 0.0, 0.0]), stop(65.0)));
+    let s = seg(&v, 5.0);
+    let (fwd, side) = travel(s);
+    // 60 s from standing: the speed ramps up at 1 m/s² (0.5 s), then holds
+    assert!(fwd / 60.0 >= 0.45, "mean forward speed {:.3} m/s", fwd / 60.0);
+    assert!(side.abs() <= 0.1 * fwd, "sideways {side:.3} m over {fwd:.3} m");
+    assert!(f(&s["yaw_change_rad"]).abs() <= 0.2, "heading drift {}", s["yaw_change_rad"]);
+    // a pair of feet every quarter second: 4 lift-offs per 0.5 s cycle
+    let steps = s["steps"].as_u64().unwrap();
+    assert!((470..=490).contains(&steps), "{steps} lift-offs");
+    assert!(f(&s["min_height_m"]) > 0.22 && f(&s["max_tilt_rad"]) < 0.15, "{s}");
+    stands_at_the_end(&v);
+}
+
+#[test]
+fn a_crawl_at_a_tenth_of_a_metre_per_second_for_thirty_seconds() {
+    let v = run("crawl", &format!("duration = 42.0\n{STAND}{}{}", walk(5.0, "crawl", [0.1, 0.0, 0.0]), stop(35.0)));
+    let s = seg(&v, 5.0);
+    let (fwd, side) = travel(s);
+    assert!(fwd / 30.0 >= 0.08, "mean forward speed {:.3} m/s", fwd / 30.0);
+    assert!(side.abs() <= 0.1 * fwd, "sideways {side:.3} m over {fwd:.3} m");
+    // one leg at a time: a lift-off per shift and swing (0.65 s)
+    let steps = s["steps"].as_u64().unwrap();
+    assert!((40..=48).contains(&steps), "{steps} lift-offs");
+    stands_at_the_end(&v);
+}
+
+#[test]
+fn turning_in_place_and_walking_sideways() {
+    let v = run("turn", &format!("duration = 28.0\n{STAND}{}{}{}", walk(5.0, "trot", [0.0, 0.0, 0.5]), walk(15.0, "trot", [0.0, 0.2, 0.0]), stop(23.0)));
+    let turn = seg(&v, 5.0);
+    assert!(f(&turn["yaw_change_rad"]) >= 4.0, "turned {} rad in 10 s", turn["yaw_change_rad"]);
+    let (a, b) = (&turn["truth_start"], &turn["truth_end"]);
+    let drift = (f(&b[0]) - f(&a[0])).hypot(f(&b[1]) - f(&a[1]));
+    assert!(drift <= 0.2, "drifted {drift:.3} m turning in place");
+    let side = seg(&v, 15.0);
+    let (fwd, left) = travel(side);
+    // 8 s at 0.2 m/s, from a turn (the yaw rate brakes at 2 rad/s²)
+    assert!(left >= 0.8 * 0.2 * 8.0, "sideways {left:.3} m");
+    assert!(fwd.abs() <= 0.5 * left, "forward drift {fwd:.3} m while walking {left:.3} m sideways");
+    stands_at_the_end(&v);
+}
+
+#[test]
+fn a_crawl_becomes_a_trot_without_stopping_and_a_push_while_trotting_is_walked_off() {
+    let v = run(
+        "switch",
+        &format!(
+            "duration = 26.0\n{STAND}{}{}[[at]]\nt = 14.0\npush = {{ force = [0.0, 50.0, 0.0], seconds = 0.2 }}\n{}",
+            walk(5.0, "crawl", [0.1, 0.0, 0.0]),
+            walk(10.0, "trot", [0.3, 0.0, 0.0]),
+            stop(20.0)
+        ),
+    );
+    // walking throughout: no stand between the gaits
+    let (fwd, _) = travel(seg(&v, 10.0));
+    assert!(fwd / 4.0 >= 0.2, "trotting {:.3} m/s after the crawl", fwd / 4.0);
+    let push = seg(&v, 14.0);
+    assert_eq!(push["state_end"], "walking");
+    assert!(push["steps"].as_u64().unwrap() > 0 && f(&push["max_tilt_rad"]) < 0.3, "{push}");
+    stands_at_the_end(&v);
+}
