@@ -116,6 +116,14 @@ fn turning_in_place_and_walking_sideways() {
 }
 
 #[test]
+fn standing_a_50_n_push_is_stood_off() {
+    let v = run("push", &format!("duration = 10.0\n{STAND}[[at]]\nt = 6.0\npush = {{ force = [0.0, 50.0, 0.0], seconds = 0.2 }}\n"));
+    let s = seg(&v, 6.0);
+    assert_eq!(s["state_end"], "standing");
+    assert!(f(&s["max_tilt_rad"]) < 0.1 && f(&s["min_height_m"]) > 0.23, "{s}");
+}
+
+#[test]
 fn a_crawl_becomes_a_trot_without_stopping_and_a_push_while_trotting_is_walked_off() {
     let v = run(
         "switch",

@@ -331,6 +331,13 @@ pub struct Walk {
     pub max_yaw_accel_rad_s2: f64,
     /// A `stop` ends walking when every foot is this close to its neutral point, m.
     pub stop_tolerance_m: f64,
+    /// Standing, a step is taken when the smallest rollover coefficient K (paper
+    /// Eq. 7, from the measured gravito-inertial wrench) falls below this, m.
+    pub step_threshold_k_m: f64,
+    /// That step: its swing, and its length before the velocity's share (m);
+    /// it grows by the chassis' speed across the weak edge × √(height/g).
+    pub recovery_swing_s: f64,
+    pub recovery_step_m: f64,
 }
 
 /// Operator commands from outside the daemon (IPC clients, the gamepad).
@@ -508,6 +515,9 @@ impl RobotConfig {
             ("walk.max_accel_mps2", wk.max_accel_mps2, 0.5, 5.0),
             ("walk.max_yaw_accel_rad_s2", wk.max_yaw_accel_rad_s2, 1.0, 10.0),
             ("walk.stop_tolerance_m", wk.stop_tolerance_m, 0.002, 0.05),
+            ("walk.step_threshold_k_m", wk.step_threshold_k_m, 0.0, 0.1),
+            ("walk.recovery_swing_s", wk.recovery_swing_s, 0.1, 1.0),
+            ("walk.recovery_step_m", wk.recovery_step_m, 0.0, 0.2),
         ] {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
                 return Err(invalid(k, format!("must be in [{lo}, {hi}], got {v}")));

@@ -35,7 +35,7 @@ use quad_kin::spatial::stack;
 use quad_kin::{KinError, RobotModel, Se3, Twist};
 
 use crate::estimate::Estimator;
-use crate::gait::Planner;
+use crate::gait::{Planner, swing_point};
 use crate::io::*;
 use crate::params::{ControlParams, LegAngles};
 
@@ -82,6 +82,17 @@ enum Cmd {
 struct Pose {
     xyz: [f64; 3],
     rpy: [f64; 3],
+}
+
+/// A standing robot's step across its weakest support edge (paper: the
+/// stability-driven step).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct RecoveryStep {
+    leg: usize,
+    from: Vector3<f64>,
+    to: Vector3<f64>,
+    elapsed: f64,
+    duration: f64,
 }
 
 /// The inner state of the current state.
@@ -202,6 +213,8 @@ pub struct Controller {
     diag_waiting: Option<(u32, Nanos)>,
     // walking
     gait: Option<Planner>,
+    /// Standing: a step out across a weak support edge, in the air.
+    recovery: Option<RecoveryStep>,
     /// Which feet bear weight, as planned (the estimate's stance legs).
     contacts: [bool; LEGS],
     /// Swings begun, over the run.
@@ -283,6 +296,7 @@ impl Controller {
             com: Vector3::zeros(),
             diag_seq: 0,
             diag_waiting: None,
+            recovery: None,
             gait: None,
             contacts: [true; LEGS],
             lift_offs: 0,
@@ -374,7 +388,10 @@ impl Controller {
                 self.seen_active[i] = false;
             }
         }
-        if self.phase != Phase::Walk {
+        if self.phase != Phase::Stand {
+            self.recovery = None;
+        }
+        if self.phase != Phase::Walk && self.recovery.is_none() {
             self.contacts = [true; LEGS];
         }
         CycleOutput { commands, diag, record: self.record(t, &contacts) }
@@ -566,6 +583,7 @@ impl Controller {
             }
             (Request::Home, State::Folded) => Ok(()),
             (Request::Sit, State::Standing) => {
+                self.land_recovery_step();
                 self.state = State::SittingDown;
                 // back down to the attitude it rose from: on a slope, parallel to the ground
                 let from = self.commanded_pose();
@@ -611,6 +629,7 @@ impl Controller {
                 match self.gait.as_mut() {
                     Some(g) if self.state == State::Walking => g.command(gait, velocity),
                     _ => {
+                        self.land_recovery_step();
                         // the planner's ground frame is the standing one: the chassis over the origin
                         let xy = nalgebra::Vector2::new(self.posture.xyz[0], self.posture.xyz[1]);
                         let mut g = Planner::new(self.p.walk, gait, self.footprint, xy, 0.0);
@@ -942,8 +961,67 @@ impl Controller {
         let v = Vector3::new(0.0, 0.0, (self.posture.xyz[2] - before.xyz[2]) / dt);
         let w = Vector3::new((self.posture.rpy[0] - before.rpy[0]) / dt, (self.posture.rpy[1] - before.rpy[1]) / dt, (self.posture.rpy[2] - before.rpy[2]) / dt);
         let pose = self.commanded_pose();
-        let feet = self.footprint.map(|p| FootWorld { position: p, in_contact: true, ..Default::default() });
-        self.foot_commands(&pose, &feet, &v, &w, &Vector3::zeros(), &Vector3::zeros())
+        let mut feet = self.footprint.map(|p| FootWorld { position: p, in_contact: true, ..Default::default() });
+        if let Some(r) = self.recovery.as_mut() {
+            r.elapsed += dt;
+            if r.elapsed >= r.duration - 1e-9 {
+                self.footprint[r.leg] = r.to;
+                feet[r.leg].position = r.to;
+                self.recovery = None;
+            } else {
+                let (p, pv) = swing_point(r.from, r.to, r.elapsed / r.duration, self.p.walk.step_height_m, r.duration);
+                feet[r.leg] = FootWorld { position: p, velocity: pv, in_contact: false, ..Default::default() };
+            }
+        }
+        self.contacts = feet.map(|f| f.in_contact);
+        let cmds = self.foot_commands(&pose, &feet, &v, &w, &Vector3::zeros(), &Vector3::zeros())?;
+        self.stability_step(&pose);
+        Ok(cmds)
+    }
+
+    /// The paper's stability-driven stepping: K_ij (Eq. 7) about every support
+    /// edge from the measured gravito-inertial wrench — `−m` × the IMU's specific
+    /// force (gravity, pushes and the body's acceleration all in it; gravity alone
+    /// without an IMU) through the centre of mass. When the smallest falls below
+    /// `walk.step_threshold_k_m`, the weak edge's foot whose lifting leaves the
+    /// better support steps out across that edge, by `recovery_step_m` plus the
+    /// chassis' speed across the edge × √(h/g) (the capture point's offset).
+    fn stability_step(&mut self, pose: &Pose) {
+        let rt = self.est.rot.transpose();
+        let m = self.body.model.total_mass;
+        let g = self.p.gravity_mps2;
+        let f = match self.est.specific_force {
+            Some(sf) if self.p.imu_available => -m * sf,
+            _ => rt * Vector3::new(0.0, 0.0, -m * g),
+        };
+        let wrench = stack(&self.com.cross(&f), &f);
+        let rep = quad_dyn::stability::stability(&self.est.feet, &self.contacts, &wrench, &self.com, &(rt * Vector3::z()));
+        let Some(k) = rep.margin else { return };
+        self.margin_k = k;
+        let wk = self.p.walk;
+        if self.recovery.is_some() || self.state != State::Standing || k >= wk.step_threshold_k_m {
+            return;
+        }
+        let (Some(leg), Some(dir)) = (rep.step_leg, rep.step_direction) else { return };
+        let across = (rt * self.est.velocity).dot(&dir).max(0.0);
+        let h = if self.est.height_m.is_finite() { self.est.height_m } else { pose.xyz[2] };
+        let d = (wk.recovery_step_m + across * (h.max(0.0) / g).sqrt()).min(wk.max_step_m);
+        // the chassis-frame direction on the ground
+        let mut dg = rotation(&pose.rpy) * dir;
+        dg.z = 0.0;
+        if !(dg.norm() > 1e-6 && d.is_finite()) {
+            return;
+        }
+        let from = self.footprint[leg];
+        self.recovery = Some(RecoveryStep { leg, from, to: from + dg.normalize() * d, elapsed: 0.0, duration: wk.recovery_swing_s });
+        self.lift_offs += 1;
+    }
+
+    /// A recovery step in the air lands at once where it was going (a mode change came).
+    fn land_recovery_step(&mut self) {
+        if let Some(r) = self.recovery.take() {
+            self.footprint[r.leg] = r.to;
+        }
     }
 
     /// Walking: the posture (height, roll, pitch, yaw offset) as standing, the

@@ -36,6 +36,8 @@ pub struct Estimator {
     pub battery_v: f64,
     /// This cycle's IMU sample was unusable (non-finite, or not a rotation) and was ignored.
     pub imu_rejected: bool,
+    /// The IMU's last specific force (chassis frame, m/s²: +g up at rest), if any.
+    pub specific_force: Option<Vector3<f64>>,
     initialised: bool,
 }
 
@@ -54,6 +56,7 @@ impl Default for Estimator {
             velocity: Vector3::zeros(),
             battery_v: f64::NAN,
             imu_rejected: false,
+            specific_force: None,
             initialised: false,
         }
     }
@@ -93,6 +96,7 @@ impl Estimator {
         if imu_ok {
             self.rot = *UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)).to_rotation_matrix().matrix();
             self.rate = Vector3::from(imu.rate_rad_s);
+            self.specific_force = Some(Vector3::from(imu.accel_mps2));
         }
         for l in 0..LEGS {
             let leg = &model.legs[l];

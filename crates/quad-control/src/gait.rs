@@ -112,6 +112,16 @@ fn quintic(t: f64) -> (f64, f64) {
     (t * t * t * (10.0 - 15.0 * t + 6.0 * t * t), 30.0 * t * t * (1.0 - t) * (1.0 - t))
 }
 
+/// A swinging foot's position and velocity at `tau` ∈ [0, 1] of a swing of
+/// `duration` s from `from` to `to` peaking `height` above the straight line.
+pub fn swing_point(from: Vector3<f64>, to: Vector3<f64>, tau: f64, height: f64, duration: f64) -> (Vector3<f64>, Vector3<f64>) {
+    let tau = tau.clamp(0.0, 1.0);
+    let (k, kd) = quintic(tau);
+    let lift = height * 64.0 * tau.powi(3) * (1.0 - tau).powi(3);
+    let lift_d = height * 64.0 * 3.0 * tau.powi(2) * (1.0 - tau).powi(2) * (1.0 - 2.0 * tau);
+    (from + k * (to - from) + Vector3::new(0.0, 0.0, lift), (kd * (to - from) + Vector3::new(0.0, 0.0, lift_d)) / duration)
+}
+
 /// Distance from `p` to the nearest edge of triangle `t` (negative outside).
 fn triangle_margin(p: Vector2<f64>, t: [Vector2<f64>; 3]) -> f64 {
     let area2 = (t[1] - t[0]).perp(&(t[2] - t[0]));
@@ -308,18 +318,12 @@ impl Planner {
 
         // the swinging feet's positions and velocities this cycle
         let mut feet = [FootWorld::default(); LEGS];
-        for l in 0..LEGS {
-            feet[l] = match self.swing[l] {
+        for (l, foot) in feet.iter_mut().enumerate() {
+            *foot = match self.swing[l] {
                 None => FootWorld { position: self.feet[l], in_contact: true, ..Default::default() },
                 Some(s) => {
-                    let tau = (s.elapsed / s.duration).clamp(0.0, 1.0);
                     let to = self.touchdown(l, s.duration - s.elapsed, measured);
-                    let (k, kd) = quintic(tau);
-                    let h = self.p.step_height_m;
-                    let lift = h * 64.0 * tau.powi(3) * (1.0 - tau).powi(3);
-                    let lift_d = h * 64.0 * 3.0 * tau.powi(2) * (1.0 - tau).powi(2) * (1.0 - 2.0 * tau);
-                    let pos = s.from + k * (to - s.from) + Vector3::new(0.0, 0.0, lift);
-                    let vel = (kd * (to - s.from) + Vector3::new(0.0, 0.0, lift_d)) / s.duration;
+                    let (pos, vel) = swing_point(s.from, to, s.elapsed / s.duration, self.p.step_height_m, s.duration);
                     FootWorld { position: pos, velocity: vel, in_contact: false, ..Default::default() }
                 }
             };
