@@ -76,7 +76,8 @@ fn a_trot_at_half_a_metre_per_second_for_a_minute() {
     let s = seg(&v, 5.0);
     let (fwd, side) = travel(s);
     // 60 s from standing: the speed ramps up at 1 m/s² (0.5 s), then holds
-    assert!(fwd / 60.0 >= 0.45, "mean forward speed {:.3} m/s", fwd / 60.0);
+    // (overshooting is an error too: the measured runs give 0.52 m/s)
+    assert!((0.45..=0.6).contains(&(fwd / 60.0)), "mean forward speed {:.3} m/s", fwd / 60.0);
     assert!(side.abs() <= 0.1 * fwd, "sideways {side:.3} m over {fwd:.3} m");
     assert!(f(&s["yaw_change_rad"]).abs() <= 0.2, "heading drift {}", s["yaw_change_rad"]);
     // a pair of feet every quarter second: 4 lift-offs per 0.5 s cycle
@@ -91,7 +92,7 @@ fn a_crawl_at_a_tenth_of_a_metre_per_second_for_thirty_seconds() {
     let v = run("crawl", &format!("duration = 42.0\n{STAND}{}{}", walk(5.0, "crawl", [0.1, 0.0, 0.0]), stop(35.0)));
     let s = seg(&v, 5.0);
     let (fwd, side) = travel(s);
-    assert!(fwd / 30.0 >= 0.08, "mean forward speed {:.3} m/s", fwd / 30.0);
+    assert!((0.08..=0.15).contains(&(fwd / 30.0)), "mean forward speed {:.3} m/s", fwd / 30.0);
     assert!(side.abs() <= 0.1 * fwd, "sideways {side:.3} m over {fwd:.3} m");
     // one leg at a time: a lift-off per shift and swing (0.65 s)
     let steps = s["steps"].as_u64().unwrap();
@@ -103,7 +104,8 @@ fn a_crawl_at_a_tenth_of_a_metre_per_second_for_thirty_seconds() {
 fn turning_in_place_and_walking_sideways() {
     let v = run("turn", &format!("duration = 28.0\n{STAND}{}{}{}", walk(5.0, "trot", [0.0, 0.0, 0.5]), walk(15.0, "trot", [0.0, 0.2, 0.0]), stop(23.0)));
     let turn = seg(&v, 5.0);
-    assert!(f(&turn["yaw_change_rad"]) >= 4.0, "turned {} rad in 10 s", turn["yaw_change_rad"]);
+    // 0.5 rad/s for 10 s is 5 rad; the simulated robot turns 6.1 (its two stance feet pivot)
+    assert!((4.0..=6.5).contains(&f(&turn["yaw_change_rad"])), "turned {} rad in 10 s", turn["yaw_change_rad"]);
     let (a, b) = (&turn["truth_start"], &turn["truth_end"]);
     let drift = (f(&b[0]) - f(&a[0])).hypot(f(&b[1]) - f(&a[1]));
     assert!(drift <= 0.2, "drifted {drift:.3} m turning in place");

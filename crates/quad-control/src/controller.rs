@@ -1,6 +1,6 @@
 //! The cycle function and the state machine.
 //!
-//! States: idle → homing → folded → standing_up → standing → sitting_down →
+//! States: idle → homing → folded → standing_up → standing (⇄ walking) → sitting_down →
 //! idle; any fault → fault (a controlled stop, then damping); estop latches
 //! until `clear`. One function decides every transition an operator asks for
 //! ([`Controller::handle`]); a request not allowed in the current state is
@@ -619,8 +619,14 @@ impl Controller {
                 Ok(())
             }
             (Request::Walk { gait, velocity }, State::Standing | State::Walking) => {
-                let m = self.p.max_velocity;
-                let names = ["vx_mps", "vy_mps", "yaw_rate_rad_s"];
+                // the configured bounds, and what the gait can reach (a crawl's long stance makes it slow)
+                let reach = self.footprint.iter().map(|f| f.xy().norm()).fold(0.0, f64::max);
+                let g = Planner::speed_limits(&self.p.walk, gait, reach);
+                let m: [f64; 3] = std::array::from_fn(|k| self.p.max_velocity[k].min(g[k]));
+                let names = match gait {
+                    Gait::Trot => ["vx_mps", "vy_mps", "yaw_rate_rad_s"],
+                    Gait::Crawl => ["vx_mps (crawl)", "vy_mps (crawl)", "yaw_rate_rad_s (crawl)"],
+                };
                 for k in 0..3 {
                     if !(velocity[k].is_finite() && velocity[k].abs() <= m[k]) {
                         return Err(Refusal::OutOfBounds { what: names[k], value: velocity[k], lower: -m[k], upper: m[k] });
@@ -998,6 +1004,10 @@ impl Controller {
         let rep = quad_dyn::stability::stability(&self.est.feet, &self.contacts, &wrench, &self.com, &(rt * Vector3::z()));
         let Some(k) = rep.margin else { return };
         self.margin_k = k;
+        if !self.p.imu_available || self.est.specific_force.is_none() {
+            // gravity alone leans nowhere: nothing measured to step for
+            return;
+        }
         let wk = self.p.walk;
         if self.recovery.is_some() || self.state != State::Standing || k >= wk.step_threshold_k_m {
             return;
@@ -1009,7 +1019,7 @@ impl Controller {
         // the chassis-frame direction on the ground
         let mut dg = rotation(&pose.rpy) * dir;
         dg.z = 0.0;
-        if !(dg.norm() > 1e-6 && d.is_finite()) {
+        if !(dg.norm() > 1e-6 && d.is_finite() && d >= 0.005) {
             return;
         }
         let from = self.footprint[leg];
@@ -1067,6 +1077,9 @@ impl Controller {
                 let d = p.position - Vector3::new(out.xy.x, out.xy.y, 0.0);
                 *f = Vector3::new(c * d.x + s * d.y, -s * d.x + c * d.y, d.z);
             }
+            // the ground's attitude the sit-down returns to, in the turned frame (small angles)
+            let [r, pi, y] = self.rest_rpy;
+            self.rest_rpy = [c * r + s * pi, -s * r + c * pi, y];
             self.posture.xyz[0] = 0.0;
             self.posture.xyz[1] = 0.0;
             self.posture_goal.xyz[0] = 0.0;

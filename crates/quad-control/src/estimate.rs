@@ -93,6 +93,10 @@ impl Estimator {
         let usable = imu.attitude_wxyz.iter().chain(&imu.rate_rad_s).chain(&imu.accel_mps2).all(|v| v.is_finite()) && (0.9..=1.1).contains(&norm);
         self.imu_rejected = imu.valid && !usable;
         let imu_ok = imu.valid && usable;
+        if !imu_ok {
+            // no sample this cycle: no measured lean either
+            self.specific_force = None;
+        }
         if imu_ok {
             self.rot = *UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)).to_rotation_matrix().matrix();
             self.rate = Vector3::from(imu.rate_rad_s);

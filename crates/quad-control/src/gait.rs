@@ -183,11 +183,12 @@ impl Planner {
     pub fn command(&mut self, gait: Gait, velocity: [f64; 3]) {
         self.target = velocity;
         self.stopping = false;
-        if gait != self.gait {
+        if gait == self.gait {
+            self.next_gait = None;
+        } else if self.next_gait != Some(gait) {
+            // (a stream resends the same gait: the switch's timer runs on)
             self.next_gait = Some(gait);
             self.switch_walked_s = 0.0;
-        } else {
-            self.next_gait = None;
         }
     }
 
@@ -197,9 +198,19 @@ impl Planner {
     pub fn stop(&mut self) {
         self.target = [0.0; 3];
         self.stopping = true;
-        if self.gait == Gait::Crawl {
-            self.next_gait = Some(Gait::Trot);
-        }
+        self.next_gait = (self.gait == Gait::Crawl).then_some(Gait::Trot);
+    }
+
+    /// The fastest a gait can walk: a foot may land at most `max_step_m` from its
+    /// neutral point and stays on the ground for the stance time (half of it each
+    /// side); for the yaw rate, at the neutral point farthest out (`reach_m`).
+    pub fn speed_limits(p: &Walk, gait: Gait, reach_m: f64) -> [f64; 3] {
+        let stance = match gait {
+            Gait::Trot => p.trot_stance_s,
+            Gait::Crawl => 3.0 * (p.crawl_swing_s + p.crawl_shift_s) + p.crawl_shift_s,
+        };
+        let v = p.max_step_m / (0.5 * stance);
+        [v, v, v / reach_m.max(0.05)]
     }
 
     pub fn stopping(&self) -> bool {
@@ -218,7 +229,7 @@ impl Planner {
     fn stance_s(&self) -> f64 {
         match self.gait {
             Gait::Trot => self.p.trot_stance_s,
-            // the other three legs' shifts and swings
+            // the other three legs' shifts and swings, and its own shift
             Gait::Crawl => 3.0 * (self.p.crawl_swing_s + self.p.crawl_shift_s) + self.p.crawl_shift_s,
         }
     }

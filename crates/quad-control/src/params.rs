@@ -59,7 +59,7 @@ pub struct ControlParams {
     pub deploy_velocity_rad_s: f64,
     pub stand: Stand,
     pub walk: quad_config::Walk,
-    /// Commanded velocities beyond are clamped: vx, vy (m/s), yaw rate (rad/s).
+    /// Commanded velocities beyond are refused: vx, vy (m/s), yaw rate (rad/s).
     pub max_velocity: [f64; 3],
     pub safety: Safety,
     /// Chassis origin above the ground when it rests on its belly (half the URDF's box), m.

@@ -368,8 +368,8 @@ fn standing_a_low_rollover_coefficient_makes_the_weak_edges_feet_step_out_until_
     let mut out = p.cycle(&mut c);
     for _ in 0..600 {
         out = p.cycle(&mut c);
-        for l in 0..4 {
-            stepped[l] |= !out.record.estimate.contacts[l];
+        for (s, c) in stepped.iter_mut().zip(out.record.estimate.contacts) {
+            *s |= !c;
         }
     }
     // feet of the weak side stepped out, one at a time, until K was above the threshold again
