@@ -118,6 +118,22 @@ fn turning_in_place_and_walking_sideways() {
 }
 
 #[test]
+fn a_trot_on_friction_half_with_a_payload_and_on_a_slope_and_a_crawl_on_friction_half() {
+    for (name, world, gait, v) in [
+        ("trot-friction", "friction = 0.5", "trot", 0.3),
+        ("trot-payload", "payload_kg = 2.0", "trot", 0.3),
+        ("trot-slope", "slope_deg = 5.0", "trot", 0.3),
+        ("crawl-friction", "friction = 0.5", "crawl", 0.1),
+    ] {
+        let r = run(name, &format!("duration = 25.0\n[world]\n{world}\n{STAND}{}{}", walk(5.0, gait, [v, 0.0, 0.0]), stop(20.0)));
+        let (fwd, side) = travel(seg(&r, 5.0));
+        assert!(fwd / 15.0 >= 0.75 * v, "{name}: {:.3} m/s", fwd / 15.0);
+        assert!(side.abs() <= 0.1 * fwd, "{name}: sideways {side:.3} m over {fwd:.3} m");
+        stands_at_the_end(&r);
+    }
+}
+
+#[test]
 fn standing_a_50_n_push_is_stood_off() {
     let v = run("push", &format!("duration = 10.0\n{STAND}[[at]]\nt = 6.0\npush = {{ force = [0.0, 50.0, 0.0], seconds = 0.2 }}\n"));
     let s = seg(&v, 6.0);
