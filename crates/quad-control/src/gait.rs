@@ -277,6 +277,7 @@ impl Planner {
         let v = self.velocity;
         let r = rot2(self.heading);
         let vw = r * Vector2::new(v[0], v[1]);
+        let shift_before = self.shift;
         self.xy += vw * dt;
         self.heading += v[2] * dt;
 
@@ -339,7 +340,9 @@ impl Planner {
                 }
             };
         }
-        GaitOut { xy: self.xy + self.shift, heading: self.heading, velocity_world: [vw.x, vw.y, v[2]], feet, done }
+        // the chassis moves with the crawl's shift too
+        let vs = if dt > 0.0 { (self.shift - shift_before) / dt } else { Vector2::zeros() };
+        GaitOut { xy: self.xy + self.shift, heading: self.heading, velocity_world: [vw.x + vs.x, vw.y + vs.y, v[2]], feet, done }
     }
 
     fn trot(&mut self, dt: f64) {
