@@ -949,9 +949,10 @@ impl Controller {
         DiagRequest { seq: self.diag_seq, servo, action }
     }
 
-    /// Standing: the posture moves towards the operator's goal at the configured
-    /// rates; the commanded height is corrected slowly from the estimated one.
-    fn standing(&mut self, dt: f64) -> Result<[Cmd; SERVOS], FaultCause> {
+    /// The posture one cycle towards the operator's goal at the configured rates,
+    /// and the slow correction of the commanded height from the estimated one
+    /// (standing and walking alike); returns the posture before.
+    fn advance_posture(&mut self, dt: f64) -> Pose {
         let st = &self.p.stand;
         let (lin, ang) = (st.posture_rate_m_s * dt, st.posture_rate_rad_s * dt);
         let before = self.posture;
@@ -964,6 +965,13 @@ impl Controller {
             let e = self.posture.xyz[2] - self.est.height_m;
             self.height_correction_m = (self.height_correction_m + st.height_correction_per_s * e * dt).clamp(-st.height_correction_max_m, st.height_correction_max_m);
         }
+        before
+    }
+
+    /// Standing: the posture moves towards the operator's goal at the configured
+    /// rates; the commanded height is corrected slowly from the estimated one.
+    fn standing(&mut self, dt: f64) -> Result<[Cmd; SERVOS], FaultCause> {
+        let before = self.advance_posture(dt);
         let v = Vector3::new(0.0, 0.0, (self.posture.xyz[2] - before.xyz[2]) / dt);
         let w = Vector3::new((self.posture.rpy[0] - before.rpy[0]) / dt, (self.posture.rpy[1] - before.rpy[1]) / dt, (self.posture.rpy[2] - before.rpy[2]) / dt);
         let pose = self.commanded_pose();
@@ -1039,18 +1047,7 @@ impl Controller {
     /// that has brought the feet home stands, re-basing the ground frame under
     /// the chassis (standing's frame has the chassis over its origin).
     fn walking(&mut self, dt: f64) -> Result<[Cmd; SERVOS], FaultCause> {
-        let st = &self.p.stand;
-        let (lin, ang) = (st.posture_rate_m_s * dt, st.posture_rate_rad_s * dt);
-        let before = self.posture;
-        let g = self.posture_goal;
-        self.posture.xyz[2] = towards(before.xyz[2], g.xyz[2], lin);
-        for k in 0..3 {
-            self.posture.rpy[k] = towards(before.rpy[k], g.rpy[k], ang);
-        }
-        if self.est.height_m.is_finite() {
-            let e = self.posture.xyz[2] - self.est.height_m;
-            self.height_correction_m = (self.height_correction_m + st.height_correction_per_s * e * dt).clamp(-st.height_correction_max_m, st.height_correction_max_m);
-        }
+        let before = self.advance_posture(dt);
         // measured: the estimate's velocity in the chassis frame, and the yaw rate
         let vb = self.est.rot.transpose() * self.est.velocity;
         let measured = [vb.x, vb.y, self.est.rate.z];

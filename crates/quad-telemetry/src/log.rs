@@ -204,10 +204,17 @@ fn ts(ns: u64) -> Timestamp {
 
 impl LogWriter {
     pub fn create(path: &Path, meta: LogMeta, opts: LogOptions) -> Result<Self, LogError> {
+        let mut w = Self::new(path.to_path_buf(), meta, opts, None);
+        w.open_file(path.to_path_buf())?;
+        Ok(w)
+    }
+
+    fn new(base: PathBuf, meta: LogMeta, opts: LogOptions, mirror: Option<Box<dyn Mirror>>) -> Self {
         let view_every_ns = if opts.view_hz.is_finite() && opts.view_hz > 0.0 { (1e9 / opts.view_hz) as u64 } else { u64::MAX };
-        let mut w = LogWriter {
+        LogWriter {
             open: None,
-            base: path.to_path_buf(),
+            to_file: mirror.is_none(),
+            base,
             meta,
             opts,
             last_flush: Instant::now(),
@@ -217,12 +224,9 @@ impl LogWriter {
             seq: 0,
             stats: WriteStats::default(),
             buf: Vec::with_capacity(8192),
-            mirror: None,
-            to_file: true,
+            mirror,
             last_description_ns: None,
-        };
-        w.open_file(path.to_path_buf())?;
-        Ok(w)
+        }
     }
 
     /// Also hands every message to `mirror` (the live view).
@@ -233,23 +237,7 @@ impl LogWriter {
 
     /// A writer with no file: everything goes to `mirror` only.
     pub fn mirror_only(meta: LogMeta, opts: LogOptions, mirror: Box<dyn Mirror>) -> Self {
-        let view_every_ns = if opts.view_hz.is_finite() && opts.view_hz > 0.0 { (1e9 / opts.view_hz) as u64 } else { u64::MAX };
-        LogWriter {
-            open: None,
-            base: PathBuf::new(),
-            meta,
-            opts,
-            last_flush: Instant::now(),
-            last_view_ns: None,
-            view_every_ns,
-            last: None,
-            seq: 0,
-            stats: WriteStats::default(),
-            buf: Vec::with_capacity(8192),
-            mirror: Some(mirror),
-            to_file: false,
-            last_description_ns: None,
-        }
+        Self::new(PathBuf::new(), meta, opts, Some(mirror))
     }
 
     fn mcap_err(&self, source: mcap::McapError) -> LogError {
