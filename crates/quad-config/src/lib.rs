@@ -338,6 +338,19 @@ pub struct Walk {
     /// it grows by the chassis' speed across the weak edge × √(height/g).
     pub recovery_swing_s: f64,
     pub recovery_step_m: f64,
+    /// Touchdown sensing: past this fraction of its swing, a foot has landed
+    /// once the vertical force the servos feel on it (beyond the plan's) exceeds
+    /// `touchdown_force_n` (N).
+    pub touchdown_sense_from: f64,
+    pub touchdown_force_n: f64,
+    /// A foot on its planned footfall is checked this long (s): measured more
+    /// than `touchdown_tolerance_m` (m) above it, it stands there; below it, it
+    /// goes on down at `probe_speed_mps` (m/s), at most `probe_depth_m` (m)
+    /// below the footfall, until it feels the ground.
+    pub touchdown_verify_s: f64,
+    pub touchdown_tolerance_m: f64,
+    pub probe_speed_mps: f64,
+    pub probe_depth_m: f64,
 }
 
 /// Operator commands from outside the daemon (IPC clients, the gamepad).
@@ -518,6 +531,12 @@ impl RobotConfig {
             ("walk.step_threshold_k_m", wk.step_threshold_k_m, 0.0, 0.1),
             ("walk.recovery_swing_s", wk.recovery_swing_s, 0.1, 1.0),
             ("walk.recovery_step_m", wk.recovery_step_m, 0.0, 0.2),
+            ("walk.touchdown_sense_from", wk.touchdown_sense_from, 0.3, 1.0),
+            ("walk.touchdown_force_n", wk.touchdown_force_n, 1.0, 200.0),
+            ("walk.touchdown_verify_s", wk.touchdown_verify_s, 0.0, 0.5),
+            ("walk.probe_speed_mps", wk.probe_speed_mps, 0.01, 1.0),
+            ("walk.probe_depth_m", wk.probe_depth_m, 0.0, 0.15),
+            ("walk.touchdown_tolerance_m", wk.touchdown_tolerance_m, 0.001, 0.05),
         ] {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
                 return Err(invalid(k, format!("must be in [{lo}, {hi}], got {v}")));

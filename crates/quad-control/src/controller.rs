@@ -35,7 +35,7 @@ use quad_kin::spatial::stack;
 use quad_kin::{KinError, RobotModel, Se3, Twist};
 
 use crate::estimate::Estimator;
-use crate::gait::{Planner, swing_point};
+use crate::gait::{FootSense, Planner, swing_point};
 use crate::io::*;
 use crate::params::{ControlParams, LegAngles};
 
@@ -56,6 +56,8 @@ const FAULT_CODES: std::ops::RangeInclusive<i8> = 32..=48;
 /// Consecutive commanded cycles before a stopped reply means the servo reset
 /// (a command takes effect after its own cycle's reply).
 const ACTIVE_AFTER_CYCLES: u32 = 3;
+/// Walking, the body rises and falls with the ground the feet found with this time constant, s.
+const TERRAIN_FOLLOW_S: f64 = 0.3;
 
 /// What one servo is told, before the limit stage.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -219,6 +221,11 @@ pub struct Controller {
     contacts: [bool; LEGS],
     /// Swings begun, over the run.
     lift_offs: u64,
+    /// Touchdowns sensed above / below the planned footfall, over the run.
+    touchdowns_early: u64,
+    touchdowns_late: u64,
+    /// Walking: how much higher than the standing ground the feet stand (low-passed), m.
+    terrain_z_m: f64,
     // counters
     limit_code: [i8; SERVOS],
     limit_code_cycles: u64,
@@ -300,6 +307,9 @@ impl Controller {
             gait: None,
             contacts: [true; LEGS],
             lift_offs: 0,
+            touchdowns_early: 0,
+            touchdowns_late: 0,
+            terrain_z_m: 0.0,
             limit_code: [0; SERVOS],
             limit_code_cycles: 0,
             bus_errors: 0,
@@ -334,7 +344,7 @@ impl Controller {
         // estimate (the feet bear the robot in every state but walking: it rests
         // on its folded legs; walking, the planned stance legs)
         let contacts = self.contacts;
-        self.est.update(input, &self.body.model, &contacts, dt, self.p.gravity_mps2, self.p.safety.battery_filter_s);
+        self.est.update(input, &self.body.model, &contacts, &self.tau_cmd, dt, self.p.gravity_mps2, self.p.safety.battery_filter_s);
         let mut limiting = false;
         for (i, s) in input.servos.iter().enumerate() {
             if let (true, Some(st)) = (s.fresh, s.state)
@@ -419,6 +429,8 @@ impl Controller {
             limit_code: self.limit_code,
             limit_code_cycles: self.limit_code_cycles,
             lift_offs: self.lift_offs,
+            touchdowns_early: self.touchdowns_early,
+            touchdowns_late: self.touchdowns_late,
             bus_errors: self.bus_errors,
         }
     }
@@ -983,8 +995,8 @@ impl Controller {
                 feet[r.leg].position = r.to;
                 self.recovery = None;
             } else {
-                let (p, pv) = swing_point(r.from, r.to, r.elapsed / r.duration, self.p.walk.step_height_m, r.duration);
-                feet[r.leg] = FootWorld { position: p, velocity: pv, in_contact: false, ..Default::default() };
+                let (p, pv, pa) = swing_point(r.from, r.to, r.elapsed / r.duration, self.p.walk.step_height_m, r.duration);
+                feet[r.leg] = FootWorld { position: p, velocity: pv, acceleration: pa, in_contact: false };
             }
         }
         self.contacts = feet.map(|f| f.in_contact);
@@ -1056,22 +1068,42 @@ impl Controller {
             self.phase = Phase::Stand;
             return self.standing(dt);
         };
-        let lift_offs = planner.lift_offs;
-        let out = planner.step(dt, measured, self.com.xy());
-        self.lift_offs += planner.lift_offs - lift_offs;
+        // touchdown sensing: each foot's vertical force beyond the plan's, and its
+        // height in the ground frame (the settled stance feet's heights plus the
+        // legs' measured differences, levelled by the IMU's attitude)
+        let (planned, stance) = (planner.feet(), planner.settled());
+        let sense: [FootSense; LEGS] = std::array::from_fn(|l| {
+            let (mut sum, mut k) = (0.0, 0.0);
+            for o in (0..LEGS).filter(|&o| stance[o] && o != l) {
+                sum += planned[o].z + (self.est.rot * (self.est.feet[l] - self.est.feet[o])).z;
+                k += 1.0;
+            }
+            let velocity = self.est.velocity + self.est.rot * (self.est.rate.cross(&self.est.feet[l]) + self.est.feet_vel[l]);
+            FootSense { force_z_n: self.est.foot_force[l].z, height_m: if k > 0.0 { sum / k } else { f64::NAN }, velocity_z_mps: velocity.z }
+        });
+        let counts = (planner.lift_offs, planner.touchdowns_early, planner.touchdowns_late);
+        let out = planner.step(dt, measured, self.com.xy(), &sense);
+        self.lift_offs += planner.lift_offs - counts.0;
+        self.touchdowns_early += planner.touchdowns_early - counts.1;
+        self.touchdowns_late += planner.touchdowns_late - counts.2;
+        // the body follows the ground the feet found (a step up, a step down)
+        let terrain_before = self.terrain_z_m;
+        self.terrain_z_m += (out.ground_z_m - self.terrain_z_m) * (dt / TERRAIN_FOLLOW_S).min(1.0);
         let mut pose = self.commanded_pose();
         pose.xyz[0] = out.xy.x;
         pose.xyz[1] = out.xy.y;
+        pose.xyz[2] += self.terrain_z_m;
         pose.rpy[2] += out.heading;
-        let v = Vector3::new(out.velocity_world[0], out.velocity_world[1], (self.posture.xyz[2] - before.xyz[2]) / dt);
+        let v = Vector3::new(out.velocity_world[0], out.velocity_world[1], (self.posture.xyz[2] - before.xyz[2] + self.terrain_z_m - terrain_before) / dt);
         let w = Vector3::new((self.posture.rpy[0] - before.rpy[0]) / dt, (self.posture.rpy[1] - before.rpy[1]) / dt, (self.posture.rpy[2] - before.rpy[2]) / dt + out.velocity_world[2]);
         self.contacts = out.feet.map(|f| f.in_contact);
         let cmds = self.foot_commands(&pose, &out.feet, &v, &w, &Vector3::zeros(), &Vector3::zeros())?;
         if out.done {
             // standing again: the ground frame moves under the chassis, turned by the heading walked
             let (c, s) = (out.heading.cos(), out.heading.sin());
+            // (and raised to the ground the feet stand on)
             for (f, p) in self.footprint.iter_mut().zip(&out.feet) {
-                let d = p.position - Vector3::new(out.xy.x, out.xy.y, 0.0);
+                let d = p.position - Vector3::new(out.xy.x, out.xy.y, self.terrain_z_m);
                 *f = Vector3::new(c * d.x + s * d.y, -s * d.x + c * d.y, d.z);
             }
             // the ground's attitude the sit-down returns to, in the turned frame (small angles)
@@ -1082,6 +1114,7 @@ impl Controller {
             self.posture_goal.xyz[0] = 0.0;
             self.posture_goal.xyz[1] = 0.0;
             self.gait = None;
+            self.terrain_z_m = 0.0;
             self.contacts = [true; LEGS];
             self.state = State::Standing;
             self.phase = Phase::Stand;

@@ -4,7 +4,7 @@
 //! carries the fast part, the legs pin the slow part). Only what the robot has.
 
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
-use quad_config::{LEGS, ServoId};
+use quad_config::{JOINTS_PER_LEG, LEGS, SERVOS, ServoId};
 use quad_kin::RobotModel;
 
 use crate::io::{CycleInput, Estimate};
@@ -38,6 +38,11 @@ pub struct Estimator {
     pub imu_rejected: bool,
     /// The IMU's last specific force (chassis frame, m/s²: +g up at rest), if any.
     pub specific_force: Option<Vector3<f64>>,
+    /// The force on each sole beyond the plan's, as the servos feel it (world
+    /// axes, N; NaN where a joint had no feed-forward torque to compare with):
+    /// `J⁻ᵀ(τ_ff − τ_measured)`. A swinging foot is planned to carry nothing,
+    /// so this is the ground (or an obstacle) pushing on it: touchdown sensing.
+    pub foot_force: [Vector3<f64>; LEGS],
     initialised: bool,
 }
 
@@ -57,15 +62,18 @@ impl Default for Estimator {
             battery_v: f64::NAN,
             imu_rejected: false,
             specific_force: None,
+            foot_force: [Vector3::repeat(f64::NAN); LEGS],
             initialised: false,
         }
     }
 }
 
 impl Estimator {
-    /// One cycle: `contacts` are the feet the plan has on the ground, `dt` the
-    /// time since the last cycle, `battery_tau_s` the battery filter's time constant.
-    pub fn update(&mut self, input: &CycleInput, model: &RobotModel, contacts: &[bool; LEGS], dt: f64, gravity: f64, battery_tau_s: f64) {
+    /// One cycle: `contacts` are the feet the plan has on the ground, `tau_ff`
+    /// the feed-forward torques last sent (NaN: none), `dt` the time since the
+    /// last cycle, `battery_tau_s` the battery filter's time constant.
+    #[allow(clippy::too_many_arguments)]
+    pub fn update(&mut self, input: &CycleInput, model: &RobotModel, contacts: &[bool; LEGS], tau_ff: &[f64; SERVOS], dt: f64, gravity: f64, battery_tau_s: f64) {
         let mut known = true;
         let mut v_min = f64::INFINITY;
         for id in ServoId::all() {
@@ -105,7 +113,14 @@ impl Estimator {
         for l in 0..LEGS {
             let leg = &model.legs[l];
             self.feet[l] = leg.shoulder + leg.fk(&self.q[l]);
-            self.feet_vel[l] = leg.jacobian(&self.q[l]) * self.qd[l];
+            let j = leg.jacobian(&self.q[l]);
+            self.feet_vel[l] = j * self.qd[l];
+            // τ = τ_ff − Jᵀ·F_extra (the servo's position loop supplies the difference)
+            let d = Vector3::from_fn(|k, _| tau_ff[l * JOINTS_PER_LEG + k] - self.tau[l][k]);
+            self.foot_force[l] = match j.transpose().try_inverse() {
+                Some(jt_inv) if d.iter().all(|x| x.is_finite()) => self.rot * (jt_inv * d),
+                _ => Vector3::repeat(f64::NAN),
+            };
         }
         // legs: the chassis above the stance soles, and its velocity if they stand still
         let n = contacts.iter().filter(|&&c| c).count();
@@ -162,6 +177,7 @@ impl Estimator {
             feet_m: self.feet.map(|f| [f.x, f.y, f.z]),
             feet_vel_mps: self.feet_vel.map(|v| [v.x, v.y, v.z]),
             contacts: *contacts,
+            foot_force_n: self.foot_force.map(|f| [f.x, f.y, f.z]),
             battery_v: self.battery_v,
         }
     }

@@ -24,6 +24,21 @@
 //! with the largest margin in the remaining triangle, plus how far that foot lags
 //! behind its touchdown point (a lagging foot needs the step most).
 //!
+//! **Touchdown** is sensed, not assumed. The servos' position loops feel what
+//! the plan did not expect ([`FootSense`]: the force on the sole beyond the
+//! plan's, and its height as the legs measure it from the stance feet). Past
+//! `touchdown_sense_from` of its swing, a foot whose vertical force exceeds
+//! `touchdown_force_n`, and that has stopped going down, has landed early (a
+//! step up), where it is. A foot that
+//! reaches its planned footfall stands there, loaded, and is checked for
+//! `touchdown_verify_s`: measured higher than planned (it landed on something
+//! and the path went on into it) it stands where it is; measured lower (the
+//! load pushes it into a hole, down a step) it is unloaded and goes on down at
+//! `probe_speed_mps`, at most `probe_depth_m`, until it feels the ground (late).
+//! A foot always stands where it was found, so the body math carries the robot
+//! on the ground there is; a probing foot keeps the next pair (trot) or the
+//! next shift (crawl) waiting.
+//!
 //! A `stop` brings the velocity to zero at the configured deceleration and
 //! steps on until every foot is within `stop_tolerance_m` of its neutral
 //! point; the planner then says it is done, with all four feet down.
@@ -40,7 +55,37 @@ struct Swing {
     from: Vector3<f64>,
     elapsed: f64,
     duration: f64,
+    /// Where the foot was sent last cycle (ground frame).
+    last: Vector3<f64>,
+    /// Probing: going straight down from here, feeling for the ground; how far so far, m.
+    probe: Option<Vector3<f64>>,
+    probe_m: f64,
 }
+
+/// What the servos tell of a foot this cycle (touchdown sensing).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FootSense {
+    /// Vertical force on the sole beyond the plan's, N (NaN: unknown, nothing sensed).
+    pub force_z_n: f64,
+    /// The sole's height in the ground frame as the legs measure it from the
+    /// stance feet (NaN: unknown), m. Only the height: the horizontal position
+    /// is the plan's (a foot lands where it was sent; the yaw that would turn
+    /// the legs' vectors into the ground frame is the least known angle).
+    pub height_m: f64,
+    /// The sole's vertical velocity, world frame (NaN: unknown), m/s.
+    pub velocity_z_mps: f64,
+}
+
+impl Default for FootSense {
+    fn default() -> Self {
+        FootSense { force_z_n: f64::NAN, height_m: f64::NAN, velocity_z_mps: f64::NAN }
+    }
+}
+
+/// A swinging foot whose force says touchdown must also have stopped going
+/// down (slower than this, m/s): a foot the servos' lag still carries down
+/// feels the same force in the air.
+const LANDED_MAX_DESCENT_MPS: f64 = 0.1;
 
 /// The crawl's schedule: shifting the body before `leg` swings, or swinging it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -76,6 +121,8 @@ pub struct Planner {
     /// Each foot's neutral point: relative to the chassis origin, in the heading frame.
     neutral: [Vector3<f64>; LEGS],
     swing: [Option<Swing>; LEGS],
+    /// A foot that reached its planned footfall: time left to check that the ground is there, s.
+    verify_s: [f64; LEGS],
     /// Diagonal pairs (trot): the legs with `pair[l] == 0` swing first.
     pair: [u8; LEGS],
     /// A pair whose turn came while the other was still in the air.
@@ -83,6 +130,9 @@ pub struct Planner {
     /// The trot's first cycle: the first pair lifts at once.
     fresh: bool,
     pub lift_offs: u64,
+    /// Touchdowns sensed above / below the planned footfall by more than `touchdown_tolerance_m`.
+    pub touchdowns_early: u64,
+    pub touchdowns_late: u64,
 }
 
 /// One cycle's plan.
@@ -96,6 +146,9 @@ pub struct GaitOut {
     pub feet: [FootWorld; LEGS],
     /// A stop asked for is complete: every foot down at its neutral point.
     pub done: bool,
+    /// How much higher than where the robot stood up the feet stand (their mean,
+    /// each foot where it last landed), m: the ground the body should follow.
+    pub ground_z_m: f64,
 }
 
 fn rot2(a: f64) -> nalgebra::Matrix2<f64> {
@@ -112,14 +165,20 @@ fn quintic(t: f64) -> (f64, f64) {
     (t * t * t * (10.0 - 15.0 * t + 6.0 * t * t), 30.0 * t * t * (1.0 - t) * (1.0 - t))
 }
 
-/// A swinging foot's position and velocity at `tau` ∈ [0, 1] of a swing of
-/// `duration` s from `from` to `to` peaking `height` above the straight line.
-pub fn swing_point(from: Vector3<f64>, to: Vector3<f64>, tau: f64, height: f64, duration: f64) -> (Vector3<f64>, Vector3<f64>) {
-    let tau = tau.clamp(0.0, 1.0);
-    let (k, kd) = quintic(tau);
-    let lift = height * 64.0 * tau.powi(3) * (1.0 - tau).powi(3);
-    let lift_d = height * 64.0 * 3.0 * tau.powi(2) * (1.0 - tau).powi(2) * (1.0 - 2.0 * tau);
-    (from + k * (to - from) + Vector3::new(0.0, 0.0, lift), (kd * (to - from) + Vector3::new(0.0, 0.0, lift_d)) / duration)
+/// A swinging foot's position, velocity and acceleration at `tau` ∈ [0, 1] of
+/// a swing of `duration` s from `from` to `to` peaking `height` above the
+/// straight line (the acceleration goes into the legs' feed-forward, so the
+/// servos' position loops feel only what the plan did not expect: touchdown).
+pub fn swing_point(from: Vector3<f64>, to: Vector3<f64>, tau: f64, height: f64, duration: f64) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+    let t = tau.clamp(0.0, 1.0);
+    let (k, kd) = quintic(t);
+    let kdd = 60.0 * t - 180.0 * t * t + 120.0 * t * t * t;
+    let u = t * (1.0 - t);
+    let lift = height * 64.0 * u.powi(3);
+    let lift_d = height * 192.0 * u * u * (1.0 - 2.0 * t);
+    let lift_dd = height * 384.0 * u * ((1.0 - 2.0 * t).powi(2) - u);
+    let d = to - from;
+    (from + k * d + Vector3::new(0.0, 0.0, lift), (kd * d + Vector3::new(0.0, 0.0, lift_d)) / duration, (kdd * d + Vector3::new(0.0, 0.0, lift_dd)) / (duration * duration))
 }
 
 /// Distance from `p` to the nearest edge of triangle `t` (negative outside).
@@ -168,10 +227,13 @@ impl Planner {
             feet,
             neutral,
             swing: [None; LEGS],
+            verify_s: [0.0; LEGS],
             pair,
             pending: [false; 2],
             fresh: true,
             lift_offs: 0,
+            touchdowns_early: 0,
+            touchdowns_late: 0,
         }
     }
 
@@ -222,6 +284,12 @@ impl Planner {
         std::array::from_fn(|l| self.swing[l].is_none())
     }
 
+    /// The feet standing where the plan knows they are: down, and not being
+    /// checked after reaching a planned footfall (the reference for measuring the others).
+    pub fn settled(&self) -> [bool; LEGS] {
+        std::array::from_fn(|l| self.swing[l].is_none() && self.verify_s[l] <= 0.0)
+    }
+
     pub fn feet(&self) -> [Vector3<f64>; LEGS] {
         self.feet
     }
@@ -255,7 +323,8 @@ impl Planner {
     }
 
     fn lift(&mut self, l: usize, duration: f64) {
-        self.swing[l] = Some(Swing { from: self.feet[l], elapsed: 0.0, duration });
+        self.swing[l] = Some(Swing { from: self.feet[l], elapsed: 0.0, duration, last: self.feet[l], probe: None, probe_m: 0.0 });
+        self.verify_s[l] = 0.0;
         self.lift_offs += 1;
     }
 
@@ -267,10 +336,24 @@ impl Planner {
             && (0..LEGS).all(|l| self.swing[l].is_none() && (self.feet[l].xy() - (self.xy + r * self.neutral[l].xy())).norm() <= self.p.stop_tolerance_m)
     }
 
+    /// A foot lands at `at`: it stands there; counted early or late against the planned footfall's height.
+    fn land(&mut self, l: usize, at: Vector3<f64>, planned_z: f64) {
+        self.verify_s[l] = 0.0;
+        let tol = self.p.touchdown_tolerance_m;
+        if at.z > planned_z + tol {
+            self.touchdowns_early += 1;
+        } else if at.z < planned_z - tol {
+            self.touchdowns_late += 1;
+        }
+        self.feet[l] = at;
+        self.swing[l] = None;
+    }
+
     /// One cycle of `dt` s; `measured`: the estimated velocity (vx, vy in the
     /// chassis frame, yaw rate); `com`: the centre of mass's offset from the
-    /// chassis origin, horizontal, in the heading frame.
-    pub fn step(&mut self, dt: f64, measured: [f64; 3], com: Vector2<f64>) -> GaitOut {
+    /// chassis origin, horizontal, in the heading frame; `sense`: what the
+    /// servos feel of each foot.
+    pub fn step(&mut self, dt: f64, measured: [f64; 3], com: Vector2<f64>, sense: &[FootSense; LEGS]) -> GaitOut {
         // the velocity, rate-limited
         let (a, aw) = (self.p.max_accel_mps2 * dt, self.p.max_yaw_accel_rad_s2 * dt);
         self.velocity = [towards(self.velocity[0], self.target[0], a), towards(self.velocity[1], self.target[1], a), towards(self.velocity[2], self.target[2], aw)];
@@ -281,15 +364,59 @@ impl Planner {
         self.xy += vw * dt;
         self.heading += v[2] * dt;
 
-        // swings advance; those that end touch down where they were headed
+        // swings advance; touchdowns are sensed (the module's doc)
+        let p = self.p;
         for l in 0..LEGS {
-            if let Some(s) = self.swing[l].as_mut() {
-                s.elapsed += dt;
-                // (a tolerance: a swing of n periods ends on its n-th cycle despite rounding)
-                if s.elapsed >= s.duration - 1e-9 {
-                    self.feet[l] = self.touchdown(l, 0.0, measured);
-                    self.swing[l] = None;
+            let known = sense[l].height_m.is_finite();
+            let Some(mut s) = self.swing[l] else {
+                // a foot on its planned footfall, checked
+                if self.verify_s[l] > 0.0 {
+                    self.verify_s[l] -= dt;
+                    let planned_z = self.feet[l].z;
+                    // (a foot the servos' lag has not brought down yet is above its
+                    // footfall for a moment: only one still above at the check's end is on something)
+                    if known && self.verify_s[l] <= 1e-9 && sense[l].height_m > planned_z + p.touchdown_tolerance_m {
+                        // on something higher: it stands there
+                        self.land(l, Vector3::new(self.feet[l].x, self.feet[l].y, sense[l].height_m), planned_z);
+                    } else if known && sense[l].height_m < planned_z - p.touchdown_tolerance_m {
+                        // nothing under it: unloaded, it feels on down
+                        self.verify_s[l] = 0.0;
+                        let at = Vector3::new(self.feet[l].x, self.feet[l].y, sense[l].height_m);
+                        self.swing[l] = Some(Swing { from: at, elapsed: 0.0, duration: 0.0, last: at, probe: Some(at), probe_m: 0.0 });
+                    }
                 }
+                continue;
+            };
+            // (NaN compares false: an unknown force senses nothing)
+            let felt = sense[l].force_z_n > p.touchdown_force_n;
+            if let Some(start) = s.probe {
+                let depth = (start.z - (self.feet[l].z - p.probe_depth_m)).max(0.0);
+                if felt || s.probe_m >= depth {
+                    // found it (or nothing within reach: it stands at the deepest point)
+                    let at = if felt && known { Vector3::new(start.x, start.y, sense[l].height_m) } else { start - Vector3::new(0.0, 0.0, s.probe_m) };
+                    let planned_z = self.feet[l].z;
+                    self.land(l, at, planned_z);
+                } else {
+                    s.probe_m = (s.probe_m + p.probe_speed_mps * dt).min(depth);
+                    self.swing[l] = Some(s);
+                }
+                continue;
+            }
+            s.elapsed += dt;
+            let planned = self.touchdown(l, (s.duration - s.elapsed).max(0.0), measured);
+            let stopped = sense[l].velocity_z_mps > -LANDED_MAX_DESCENT_MPS;
+            if felt && stopped && s.elapsed >= p.touchdown_sense_from * s.duration {
+                // landed early, where it was sent, at the height measured (or, unknown,
+                // sent); checked like any footfall: a foot on an edge may slide off it
+                self.land(l, Vector3::new(s.last.x, s.last.y, if known { sense[l].height_m } else { s.last.z }), planned.z);
+                self.verify_s[l] = p.touchdown_verify_s;
+            } else if s.elapsed >= s.duration - 1e-9 {
+                // (a tolerance: a swing of n periods ends on its n-th cycle despite rounding)
+                self.feet[l] = planned;
+                self.swing[l] = None;
+                self.verify_s[l] = p.touchdown_verify_s;
+            } else {
+                self.swing[l] = Some(s);
             }
         }
         let all_down = self.swing.iter().all(Option::is_none);
@@ -334,15 +461,24 @@ impl Planner {
             *foot = match self.swing[l] {
                 None => FootWorld { position: self.feet[l], in_contact: true, ..Default::default() },
                 Some(s) => {
-                    let to = self.touchdown(l, s.duration - s.elapsed, measured);
-                    let (pos, vel) = swing_point(s.from, to, s.elapsed / s.duration, self.p.step_height_m, s.duration);
-                    FootWorld { position: pos, velocity: vel, in_contact: false, ..Default::default() }
+                    let (pos, vel, acceleration) = match s.probe {
+                        Some(start) => (start - Vector3::new(0.0, 0.0, s.probe_m), Vector3::new(0.0, 0.0, -self.p.probe_speed_mps), Vector3::zeros()),
+                        None => {
+                            let to = self.touchdown(l, (s.duration - s.elapsed).max(0.0), measured);
+                            swing_point(s.from, to, s.elapsed / s.duration, self.p.step_height_m, s.duration)
+                        }
+                    };
+                    if let Some(sw) = self.swing[l].as_mut() {
+                        sw.last = pos;
+                    }
+                    FootWorld { position: pos, velocity: vel, acceleration, in_contact: false }
                 }
             };
         }
         // the chassis moves with the crawl's shift too
         let vs = if dt > 0.0 { (self.shift - shift_before) / dt } else { Vector2::zeros() };
-        GaitOut { xy: self.xy + self.shift, heading: self.heading, velocity_world: [vw.x + vs.x, vw.y + vs.y, v[2]], feet, done }
+        let ground_z_m = (0..LEGS).map(|l| self.feet[l].z - self.neutral[l].z).sum::<f64>() / LEGS as f64;
+        GaitOut { xy: self.xy + self.shift, heading: self.heading, velocity_world: [vw.x + vs.x, vw.y + vs.y, v[2]], feet, done, ground_z_m }
     }
 
     fn trot(&mut self, dt: f64) {

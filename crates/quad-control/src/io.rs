@@ -408,6 +408,8 @@ pub struct Estimate {
     /// Soles' velocity relative to the chassis (chassis axes, from J·q̇), m/s.
     pub feet_vel_mps: [[f64; 3]; LEGS],
     pub contacts: [bool; LEGS],
+    /// The force on each sole beyond the plan's, felt by the servos (world axes, N).
+    pub foot_force_n: [[f64; 3]; LEGS],
     /// Filtered battery voltage (lowest servo), V.
     pub battery_v: f64,
 }
@@ -442,6 +444,10 @@ pub struct CycleRecord {
     pub limit_code_cycles: u64,
     /// Planned foot lift-offs so far.
     pub lift_offs: u64,
+    /// Touchdowns the servos sensed more than `walk.touchdown_tolerance_m`
+    /// above (early: a step up) or below (late: a step down) the planned footfall.
+    pub touchdowns_early: u64,
+    pub touchdowns_late: u64,
     pub bus_errors: u64,
 }
 

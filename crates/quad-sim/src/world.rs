@@ -17,6 +17,20 @@ use rapier3d::prelude::*;
 /// Legs × joints (the configuration's, defined once).
 pub use quad_config::{JOINTS_PER_LEG as JOINTS, LEGS};
 
+/// The most blocks and holes a world has.
+pub const MAX_PATCHES: usize = 8;
+
+/// A rectangle of the ground raised (a block) or sunk (a hole), axis-aligned
+/// in the ground's frame (tilted with it on a slope).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Patch {
+    /// Centre (x, y) and size (x, y), m.
+    pub center: [f64; 2],
+    pub size: [f64; 2],
+    /// Its top above the ground, m: positive a block, negative a hole.
+    pub height_m: f64,
+}
+
 /// How the world starts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WorldSetup {
@@ -30,6 +44,8 @@ pub struct WorldSetup {
     pub friction: f64,
     /// Ground tilt about the world y axis, rad.
     pub ground_tilt_rad: f64,
+    /// Blocks on the ground and holes in it.
+    pub terrain: [Option<Patch>; MAX_PATCHES],
     /// Physics step, s.
     pub dt: f64,
     /// Reflected rotor inertia per joint, kg·m² (rotor × gear ratio²).
@@ -47,6 +63,7 @@ impl Default for WorldSetup {
             initial_q: [[0.0; JOINTS]; LEGS],
             friction: 0.8,
             ground_tilt_rad: 0.0,
+            terrain: [None; MAX_PATCHES],
             dt: 0.001,
             // an 81xx-class rotor, ~5.5e-5 kg·m², through 19:1
             armature_kgm2: 5.5e-5 * 19.0 * 19.0,
@@ -78,6 +95,11 @@ pub struct RobotState {
     pub feet: [FootContact; LEGS],
     /// Feet (sphere centres) in the world.
     pub foot_positions: [Vector3<f64>; LEGS],
+    /// The joints' positive mechanical work so far (Σ max(τ·q̇, 0) dt: what the
+    /// actuators put in; braking returns nothing), J.
+    pub actuator_work_j: f64,
+    /// The robot's whole mass, a payload included, kg.
+    pub mass_kg: f64,
 }
 
 fn v3(v: &Vector3<f64>) -> Vec3 {
@@ -119,9 +141,11 @@ pub struct RobotWorld {
     axes: [[Vec3; JOINTS]; LEGS],
     feet: [ColliderHandle; LEGS],
     foot_offsets: [Vec3; LEGS],
-    ground: ColliderHandle,
+    /// The ground's colliders: its slabs around the holes, the holes' floors, the blocks.
+    ground: Vec<ColliderHandle>,
     base_mass: MassProperties,
     steps: u64,
+    actuator_work_j: f64,
     push: Option<(Vec3, u64)>,
     stuck: [[Option<f32>; JOINTS]; LEGS],
 }
@@ -143,11 +167,17 @@ impl RobotWorld {
 
         // ground: 200 m square, room for a minute's walk at 1 m/s in any direction
         let ground_body = bodies.insert(RigidBodyBuilder::fixed().rotation(Vec3::new(0.0, setup.ground_tilt_rad as f32, 0.0)));
-        let ground = colliders.insert_with_parent(
-            ColliderBuilder::cuboid(100.0, 100.0, 0.5).translation(Vec3::new(0.0, 0.0, -0.5)).friction(setup.friction as f32).friction_combine_rule(CoefficientCombineRule::Min).restitution(0.0),
-            ground_body,
-            &mut bodies,
-        );
+        let ground: Vec<ColliderHandle> = ground_boxes(&setup.terrain)
+            .into_iter()
+            .map(|(half, at)| {
+                let b = ColliderBuilder::cuboid(half[0] as f32, half[1] as f32, half[2] as f32)
+                    .translation(Vec3::new(at[0] as f32, at[1] as f32, at[2] as f32))
+                    .friction(setup.friction as f32)
+                    .friction_combine_rule(CoefficientCombineRule::Min)
+                    .restitution(0.0);
+                colliders.insert_with_parent(b, ground_body, &mut bodies)
+            })
+            .collect();
 
         // chassis: frame at its centre of mass
         let ci = &model.chassis_inertia;
@@ -162,7 +192,7 @@ impl RobotWorld {
         let mut links = [[chassis; JOINTS]; LEGS];
         let mut joints = [[MultibodyJointHandle::invalid(); JOINTS]; LEGS];
         let mut axes = [[Vec3::X; JOINTS]; LEGS];
-        let mut feet = [ground; LEGS];
+        let mut feet = [ground[0]; LEGS];
         let mut foot_offsets = [Vec3::ZERO; LEGS];
         for (l, leg) in model.legs.iter().enumerate() {
             let mut parent = chassis;
@@ -219,6 +249,7 @@ impl RobotWorld {
             ground,
             base_mass,
             steps: 0,
+            actuator_work_j: 0.0,
             push: None,
             stuck: [[None; JOINTS]; LEGS],
         };
@@ -294,7 +325,11 @@ impl RobotWorld {
 
     /// One physics step with these joint torques (N·m, URDF joint convention).
     pub fn step(&mut self, torque: &[[f64; JOINTS]; LEGS]) {
-        let (q, qd) = if self.stuck.iter().flatten().any(|s| s.is_some()) { self.joints() } else { ([[0.0; JOINTS]; LEGS], [[0.0; JOINTS]; LEGS]) };
+        let (q, qd) = self.joints();
+        let dt = self.params.dt as f64;
+        for (t, v) in torque.iter().flatten().zip(qd.iter().flatten()) {
+            self.actuator_work_j += (t * v).max(0.0) * dt;
+        }
         self.bodies[self.chassis].reset_torques(false);
         for l in 0..LEGS {
             for j in 0..JOINTS {
@@ -343,7 +378,9 @@ impl RobotWorld {
 
     /// Changes the foot–ground friction.
     pub fn set_friction(&mut self, mu: f64) {
-        self.colliders[self.ground].set_friction(mu as f32);
+        for &g in &self.ground {
+            self.colliders[g].set_friction(mu as f32);
+        }
         for f in self.feet {
             self.colliders[f].set_friction(mu as f32);
         }
@@ -374,17 +411,19 @@ impl RobotWorld {
         for l in 0..LEGS {
             let lower = &self.bodies[self.links[l][JOINTS - 1]];
             foot_positions[l] = nv(lower.position().transform_point(self.foot_offsets[l]));
-            if let Some(pair) = self.narrow_phase.contact_pair(self.ground, self.feet[l]) {
-                let s = if pair.collider2 == self.feet[l] { 1.0 } else { -1.0 };
-                let mut sum = 0.0f32;
-                let mut f = Vec3::ZERO;
-                for m in pair.solver_manifolds() {
-                    let imp: f32 = m.points.iter().map(|p| p.data.impulse).sum();
-                    sum += imp;
-                    f += m.data.normal * (s * imp);
+            let mut sum = 0.0f32;
+            let mut f = Vec3::ZERO;
+            for &g in &self.ground {
+                if let Some(pair) = self.narrow_phase.contact_pair(g, self.feet[l]) {
+                    let s = if pair.collider2 == self.feet[l] { 1.0 } else { -1.0 };
+                    for m in pair.solver_manifolds() {
+                        let imp: f32 = m.points.iter().map(|p| p.data.impulse).sum();
+                        sum += imp;
+                        f += m.data.normal * (s * imp);
+                    }
                 }
-                feet[l] = FootContact { in_contact: sum > 0.0, force: nv(f / dt) };
             }
+            feet[l] = FootContact { in_contact: sum > 0.0, force: nv(f / dt) };
         }
         RobotState {
             time_s: self.time_s(),
@@ -396,6 +435,87 @@ impl RobotWorld {
             qd,
             feet,
             foot_positions,
+            actuator_work_j: self.actuator_work_j,
+            mass_kg: c.mass() as f64 + self.links.iter().flatten().map(|&h| self.bodies[h].mass() as f64).sum::<f64>(),
         }
+    }
+}
+
+/// Half-extent of the ground, m: 200 m square, room for a minute's walk at 1 m/s in any direction.
+const GROUND_HALF_M: f64 = 100.0;
+
+/// The ground as boxes (half-extents, centre; ground frame): 0.5 m thick slabs
+/// with their tops at z = 0 covering the square but the holes, each hole's
+/// floor, and the blocks. The slabs: the square cut into strips at every hole's
+/// x edges, each strip into the y intervals no hole covers.
+pub fn ground_boxes(terrain: &[Option<Patch>]) -> Vec<([f64; 3], [f64; 3])> {
+    let g = GROUND_HALF_M;
+    let lo = |p: &Patch, k: usize| (p.center[k] - 0.5 * p.size[k]).clamp(-g, g);
+    let hi = |p: &Patch, k: usize| (p.center[k] + 0.5 * p.size[k]).clamp(-g, g);
+    let holes: Vec<&Patch> = terrain.iter().flatten().filter(|p| p.height_m < 0.0).collect();
+    let mut xs: Vec<f64> = vec![-g, g];
+    for h in &holes {
+        xs.push(lo(h, 0));
+        xs.push(hi(h, 0));
+    }
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    let mut out = Vec::new();
+    for w in xs.windows(2) {
+        let (x0, x1) = (w[0], w[1]);
+        if x1 - x0 < 1e-9 {
+            continue;
+        }
+        let xm = 0.5 * (x0 + x1);
+        let mut cut: Vec<(f64, f64)> = holes.iter().filter(|h| lo(h, 0) < xm && xm < hi(h, 0)).map(|h| (lo(h, 1), hi(h, 1))).collect();
+        cut.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut y = -g;
+        for (c0, c1) in cut.into_iter().chain([(g, g)]) {
+            if c0 > y + 1e-9 {
+                out.push(([0.5 * (x1 - x0), 0.5 * (c0 - y), 0.5], [xm, 0.5 * (y + c0), -0.5]));
+            }
+            y = y.max(c1);
+        }
+    }
+    for p in terrain.iter().flatten() {
+        let (half, cx, cy) = ([0.5 * p.size[0], 0.5 * p.size[1]], p.center[0], p.center[1]);
+        if p.height_m < 0.0 {
+            // the hole's floor
+            out.push(([half[0], half[1], 0.5], [cx, cy, p.height_m - 0.5]));
+        } else if p.height_m > 0.0 {
+            out.push(([half[0], half[1], 0.5 * p.height_m], [cx, cy, 0.5 * p.height_m]));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod terrain_tests {
+    use super::*;
+
+    /// The slabs cover the square but the holes, exactly once.
+    #[test]
+    fn the_slabs_cover_the_ground_but_its_holes() {
+        let hole = |c: [f64; 2], s: [f64; 2]| Some(Patch { center: c, size: s, height_m: -0.03 });
+        let mut t = [None; MAX_PATCHES];
+        t[0] = hole([0.5, 0.0], [0.2, 0.3]);
+        t[1] = hole([0.55, 0.1], [0.2, 0.3]);
+        t[2] = Some(Patch { center: [2.0, 0.0], size: [0.3, 1.0], height_m: 0.03 });
+        let boxes = ground_boxes(&t);
+        let slabs: Vec<_> = boxes.iter().filter(|(h, c)| (h[2] - 0.5).abs() < 1e-12 && (c[2] + 0.5).abs() < 1e-12).collect();
+        let covered = |x: f64, y: f64| slabs.iter().filter(|(h, c)| (x - c[0]).abs() < h[0] && (y - c[1]).abs() < h[1]).count();
+        let in_hole = |x: f64, y: f64| t.iter().flatten().filter(|p| p.height_m < 0.0).any(|p| (x - p.center[0]).abs() < 0.5 * p.size[0] && (y - p.center[1]).abs() < 0.5 * p.size[1]);
+        for i in 0..80 {
+            for j in 0..80 {
+                let (x, y) = (0.2 + 0.01 * i as f64 + 0.0013, -0.4 + 0.01 * j as f64 + 0.0017);
+                assert_eq!(covered(x, y), if in_hole(x, y) { 0 } else { 1 }, "at ({x}, {y})");
+            }
+        }
+        assert_eq!(covered(-99.9, 99.9), 1);
+        let area: f64 = slabs.iter().map(|(h, _)| 4.0 * h[0] * h[1]).sum();
+        // the union of the two holes: 0.06 + 0.06 − their 0.15 × 0.2 overlap
+        assert!((area - (200.0 * 200.0 - (0.06 + 0.06 - 0.03))).abs() < 1e-6, "{area}");
+        // two floors and the block
+        assert_eq!(boxes.len(), slabs.len() + 3);
     }
 }

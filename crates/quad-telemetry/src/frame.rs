@@ -23,7 +23,7 @@ compile_error!("the cycle frame's byte layout is little-endian");
 /// "QCYC": the first four bytes of every frame.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"QCYC");
 /// Bumped whenever the layout changes; a reader refuses any other.
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 
 /// Types whose bytes are their value: `repr(C)`, numbers only, no padding
 /// (each checked by a size assertion below).
@@ -177,6 +177,7 @@ pub struct RecordOut {
     pub est_rpy_rad: [f64; 3],
     pub est_feet_m: [[f64; 3]; LEGS],
     pub est_feet_vel_mps: [[f64; 3]; LEGS],
+    pub est_foot_force_n: [[f64; 3]; LEGS],
     pub est_battery_v: f64,
     /// The fault's numbers (see `fault_kind`): rad/limit, volts/limit, joint bounds, error.
     pub fault_values: [f64; 3],
@@ -186,6 +187,9 @@ pub struct RecordOut {
     pub time_ns: u64,
     pub limit_code_cycles: u64,
     pub lift_offs: u64,
+    /// Touchdowns sensed above / below the planned footfall (a step up, a step down).
+    pub touchdowns_early: u64,
+    pub touchdowns_late: u64,
     pub bus_errors: u64,
     pub command_seq: u32,
     /// A fault's count (misses, cycles, streak).
@@ -210,7 +214,7 @@ pub struct RecordOut {
     pub name: [u8; 24],
     pub _pad: [u8; 6],
 }
-pod!(RecordOut, 8 * (1 + 3 + 2 + 12 + 12 + 12 + 1 + 3 + 3 + 12 + 12 + 1 + 3 + 3) + 8 * 5 + 8 + 10 + 4 + 12 + 24 + 6);
+pod!(RecordOut, 8 * (1 + 3 + 2 + 12 + 12 + 12 + 1 + 3 + 3 + 12 + 12 + 12 + 1 + 3 + 3) + 8 * 7 + 8 + 10 + 4 + 12 + 24 + 6);
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -632,11 +636,14 @@ impl RecordOut {
             est_rpy_rad: e.rpy_rad,
             est_feet_m: e.feet_m,
             est_feet_vel_mps: e.feet_vel_mps,
+            est_foot_force_n: e.foot_force_n,
             est_battery_v: e.battery_v,
             cycle: r.cycle,
             time_ns: r.time_ns,
             limit_code_cycles: r.limit_code_cycles,
             lift_offs: r.lift_offs,
+            touchdowns_early: r.touchdowns_early,
+            touchdowns_late: r.touchdowns_late,
             bus_errors: r.bus_errors,
             command_seq: r.command_seq,
             state: state_code(r.state),
@@ -792,6 +799,7 @@ impl CycleOut {
                 est_rpy_rad,
                 est_feet_m,
                 est_feet_vel_mps,
+                est_foot_force_n,
                 est_battery_v,
                 contacts,
                 target_height_m,
@@ -804,6 +812,8 @@ impl CycleOut {
                 limit_code,
                 limit_code_cycles,
                 lift_offs,
+                touchdowns_early,
+                touchdowns_late,
                 bus_errors
             );
             None
@@ -876,8 +886,8 @@ mod tests {
         assert_eq!(CycleFrame::from_bytes(&b).unwrap().as_bytes(), &b[..]);
         assert!(matches!(CycleFrame::from_bytes(&b[..b.len() - 1]), Err(FrameError::Size { .. })));
         let mut v = b.clone();
-        v[4] = 2;
-        assert_eq!(CycleFrame::from_bytes(&v), Err(FrameError::Version { got: 2 }));
+        v[4] = 1;
+        assert_eq!(CycleFrame::from_bytes(&v), Err(FrameError::Version { got: 1 }), "an older layout is refused");
         let mut m = b.clone();
         m[0] = b'X';
         assert!(matches!(CycleFrame::from_bytes(&m), Err(FrameError::Magic(_))));

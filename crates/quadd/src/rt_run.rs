@@ -192,7 +192,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let link_paths: Vec<(u8, String)> = match &opts.link {
         Link::Sim => {
             let (tx, rx) = std::sync::mpsc::channel::<Result<Vec<(u8, String)>, String>>();
-            let (cfg2, params2, model2, world, buses2, mb2) = (cfg.clone(), params.clone(), model.clone(), scenario.world, buses.clone(), mb.clone());
+            let (cfg2, params2, model2, world, buses2, mb2) = (cfg.clone(), params.clone(), model.clone(), scenario.world.clone(), buses.clone(), mb.clone());
             sim_thread =
                 Some(std::thread::Builder::new().name("sim".into()).spawn(move || -> Result<(), String> { sim_main(&cfg2, &params2, &model2, &world, &buses2, &mb2, tx) }).map_err(|e| e.to_string())?);
             rx.recv().map_err(|_| "the simulator's thread ended before serving".to_string())??

@@ -106,6 +106,16 @@ pub(crate) struct Segment {
     target_height: f64,
     lift_offs_start: u64,
     lift_offs_end: u64,
+    /// Touchdowns sensed early / late, at the segment's start and end (from the records).
+    touchdowns_start: Option<[u64; 2]>,
+    touchdowns_end: [u64; 2],
+    /// The actuators' positive work at the segment's start and end (truth), J; the robot's mass, kg.
+    work_start_j: f64,
+    work_end_j: f64,
+    mass_kg: f64,
+    /// The smallest stability margins the controller computed: K (Eq. 7) and the static one, m.
+    min_margin_k: f64,
+    min_static_margin: f64,
     pub(crate) command: Option<String>,
 }
 
@@ -130,6 +140,13 @@ impl Segment {
             target_height: f64::NAN,
             lift_offs_start: lift_offs,
             lift_offs_end: lift_offs,
+            touchdowns_start: None,
+            touchdowns_end: [0; 2],
+            work_start_j: s.actuator_work_j,
+            work_end_j: s.actuator_work_j,
+            mass_kg: s.mass_kg,
+            min_margin_k: f64::INFINITY,
+            min_static_margin: f64::INFINITY,
             command: None,
         }
     }
@@ -152,6 +169,13 @@ impl Segment {
         self.state_end = rec.state;
         self.target_height = rec.target_height_m;
         self.lift_offs_end = rec.lift_offs;
+        let td = [rec.touchdowns_early, rec.touchdowns_late];
+        self.touchdowns_start.get_or_insert(td);
+        self.touchdowns_end = td;
+        self.work_end_j = s.actuator_work_j;
+        // (NaN, no support polygon, is skipped: min ignores it)
+        self.min_margin_k = self.min_margin_k.min(rec.margin_k);
+        self.min_static_margin = self.min_static_margin.min(rec.static_margin_m);
         if rec.state == State::Standing {
             // a non-finite estimate is an infinite error, not a missing one
             let eh = if rec.estimate.height_m.is_finite() { (rec.estimate.height_m - p[2]).abs() } else { f64::INFINITY };
@@ -159,6 +183,14 @@ impl Segment {
             self.est_height_err = Some(self.est_height_err.unwrap_or(0.0).max(eh));
             self.est_vel_err = Some(self.est_vel_err.unwrap_or(0.0).max(ev));
         }
+    }
+
+    /// The actuators' positive work over the weight × the distance walked
+    /// (truth, horizontal); none below 0.1 m walked.
+    pub(crate) fn cost_of_transport(&self) -> f64 {
+        let (a, b) = (&self.truth_start, &self.truth_end);
+        let d = (b[0] - a[0]).hypot(b[1] - a[1]);
+        if d < 0.1 { f64::NAN } else { (self.work_end_j - self.work_start_j) / (self.mass_kg * 9.81 * d) }
     }
 
     pub(crate) fn to_json(&self) -> Value {
@@ -177,6 +209,12 @@ impl Segment {
             "min_height_m": self.min_height,
             "min_knee_height_m": num(self.min_knee),
             "max_joint_rate_rad_s": self.max_joint_rate,
+            "touchdowns_early": self.touchdowns_end[0] - self.touchdowns_start.unwrap_or(self.touchdowns_end)[0],
+            "touchdowns_late": self.touchdowns_end[1] - self.touchdowns_start.unwrap_or(self.touchdowns_end)[1],
+            "min_margin_k_m": num(self.min_margin_k),
+            "min_static_margin_m": num(self.min_static_margin),
+            "actuator_work_j": self.work_end_j - self.work_start_j,
+            "cost_of_transport": num(self.cost_of_transport()),
             "estimate_error": {
                 "height_m": self.est_height_err,
                 "velocity_mps": self.est_vel_err,
@@ -274,8 +312,14 @@ pub(crate) fn build_sim(cfg: &quad_config::RobotConfig, params: &ControlParams, 
         let sole = model.legs[l].shoulder + model.legs[l].fk(&Vector3::from(params.home[l]));
         rest_height = rest_height.max(-sole.z);
     }
-    let setup =
-        WorldSetup { chassis_height: rest_height + 1e-4, initial_q: params.home, friction: w.friction.unwrap_or(0.8), ground_tilt_rad: w.slope_deg.unwrap_or(0.0).to_radians(), ..Default::default() };
+    let setup = WorldSetup {
+        chassis_height: rest_height + 1e-4,
+        initial_q: params.home,
+        friction: w.friction.unwrap_or(0.8),
+        ground_tilt_rad: w.slope_deg.unwrap_or(0.0).to_radians(),
+        terrain: w.terrain(),
+        ..Default::default()
+    };
     let seed = w.seed.unwrap_or(0x5eed);
     let (mut sim, net) = Sim::new(model, &setup, mounts(&map), ActuatorParams { peak_torque_nm: cfg.servo.max_torque_nm, ..Default::default() }, SimConfig { seed, ..Default::default() });
     // a real IMU is noisy: the estimator is scored with noise on (seeded, so runs stay bit-identical)
@@ -323,7 +367,7 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         (None, false) => Scenario::load(&cfg.file.parent().unwrap_or(Path::new(".")).join("scenarios/demo.toml"), &servo_ok, &bus_ok)?,
         (None, true) => Scenario::parse(crate::scenario::DEMO, Path::new("<built-in>/scenarios/demo.toml"), &servo_ok, &bus_ok)?,
     };
-    let w = scenario.world;
+    let w = scenario.world.clone();
     let ground = Ground::tilted(w.slope_deg.unwrap_or(0.0).to_radians());
 
     let (sim, net) = build_sim(&cfg, &params, &model, &w);

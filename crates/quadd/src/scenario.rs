@@ -3,7 +3,9 @@
 //!
 //! ```toml
 //! duration = 16.0              # s; the run ends here, with no automatic shutdown
-//! [world]                      # optional: friction, payload_kg, slope_deg, seed
+//! [world]                      # optional: friction, payload_kg, slope_deg, seed, blocks, holes
+//! blocks = [{ center = [0.5, 0.0], size = [0.4, 1.0], height = 0.03 }]   # m, ground frame
+//! holes = [{ center = [0.8, 0.2], size = [0.15, 0.15], depth = 0.03 }]
 //! [[at]]
 //! t = 0.0
 //! do = "stand"                 # stand | sit | posture | walk | stop | estop | clear
@@ -35,13 +37,46 @@ struct RawScenario {
 }
 
 /// The simulated world's settings.
-#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct World {
     pub friction: Option<f64>,
     pub payload_kg: Option<f64>,
     pub slope_deg: Option<f64>,
     pub seed: Option<u64>,
+    /// Raised rectangles on the ground, and sunk ones (axis-aligned, the ground's frame).
+    #[serde(default)]
+    pub blocks: Vec<Block>,
+    #[serde(default)]
+    pub holes: Vec<Hole>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Block {
+    pub center: [f64; 2],
+    pub size: [f64; 2],
+    pub height: f64,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Hole {
+    pub center: [f64; 2],
+    pub size: [f64; 2],
+    pub depth: f64,
+}
+
+impl World {
+    /// The blocks and holes as the simulator takes them.
+    pub fn terrain(&self) -> [Option<quad_sim::world::Patch>; quad_sim::world::MAX_PATCHES] {
+        let mut t = [None; quad_sim::world::MAX_PATCHES];
+        let patches = self.blocks.iter().map(|b| (b.center, b.size, b.height)).chain(self.holes.iter().map(|h| (h.center, h.size, -h.depth)));
+        for (slot, (center, size, height_m)) in t.iter_mut().zip(patches) {
+            *slot = Some(quad_sim::world::Patch { center, size, height_m });
+        }
+        t
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -181,6 +216,25 @@ impl Scenario {
         check("friction", w.friction, 0.01, 2.0, "")?;
         check("payload_kg", w.payload_kg, 0.0, 15.0, "kg")?;
         check("slope_deg", w.slope_deg, -20.0, 20.0, "deg")?;
+        let n = w.blocks.len() + w.holes.len();
+        if n > quad_sim::world::MAX_PATCHES {
+            return Err(format!("{f}: keys `world.blocks` and `world.holes`: {n} patches, at most {} in all", quad_sim::world::MAX_PATCHES));
+        }
+        let patches = w
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (format!("blocks[{i}]"), b.center, b.size, b.height, "height"))
+            .chain(w.holes.iter().enumerate().map(|(i, h)| (format!("holes[{i}]"), h.center, h.size, h.depth, "depth")));
+        for (key, center, size, h, hk) in patches {
+            for (k, v) in center.iter().enumerate() {
+                check(&format!("{key}.center[{k}]"), Some(*v), -50.0, 50.0, "m")?;
+            }
+            for (k, v) in size.iter().enumerate() {
+                check(&format!("{key}.size[{k}]"), Some(*v), 0.01, 20.0, "m")?;
+            }
+            check(&format!("{key}.{hk}"), Some(h), 0.001, 0.2, "m")?;
+        }
         let mut entries = Vec::with_capacity(raw.at.len());
         let mut last_t = f64::NEG_INFINITY;
         for (i, e) in raw.at.iter().enumerate() {
@@ -319,6 +373,13 @@ mod tests {
         .unwrap();
         assert_eq!(s.entries.len(), 6);
         assert_eq!(s.world.friction, Some(0.5));
+        let t = parse("duration = 5.0\n[world]\nblocks = [{ center = [0.5, 0.0], size = [0.4, 1.0], height = 0.03 }]\nholes = [{ center = [0.8, 0.2], size = [0.15, 0.15], depth = 0.03 }]\n")
+            .unwrap()
+            .world
+            .terrain();
+        assert_eq!(t[0].map(|p| p.height_m), Some(0.03));
+        assert_eq!(t[1].map(|p| (p.center, p.height_m)), Some(([0.8, 0.2], -0.03)));
+        assert!(t[2].is_none());
         assert_eq!(s.entries[1].action, Action::Operator(Request::Posture(PostureRequest { height_m: Some(0.28), ..Default::default() })));
         assert_eq!(s.entries[4].action, Action::BusError { bus: 2, persistent: true });
     }
@@ -337,6 +398,8 @@ mod tests {
             ("duration = nan\n", "s.toml", "duration"),
             ("duration = 5.0\n[[at]]\nt = 1.0\ndo = \"stand\"\nspeed = 2\n", "s.toml", "speed"),
             ("duration = 5.0\n[world]\nfriction = -1.0\n", "s.toml", "world.friction"),
+            ("duration = 5.0\n[world]\nholes = [{ center = [1.0, 0.0], size = [0.2, 0.2], depth = 0.5 }]\n", "s.toml", "world.holes[0].depth"),
+            ("duration = 5.0\n[world]\nblocks = [{ center = [1.0, 0.0], size = [0.0, 0.2], height = 0.03 }]\n", "s.toml", "world.blocks[0].size[0]"),
             ("duration = 5.0\n[[at]]\nt = 1.0\ndo = \"walk\"\n", "at[0]", "velocity"),
         ];
         for (text, a, b) in cases {

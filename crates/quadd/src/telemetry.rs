@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::Subcommand;
 use crossbeam_queue::ArrayQueue;
-use quad_config::{RobotConfig, SERVOS};
+use quad_config::{LEGS, RobotConfig, SERVOS};
 use quad_control::ControlParams;
 use quad_telemetry::CycleFrame;
 use quad_telemetry::frame::{name_str, state_of, step_of};
@@ -208,7 +208,10 @@ fn export(file: &Path, out: Option<&Path>) -> Result<String, String> {
     for i in 0..SERVOS {
         head += &format!(",q{i}_rad,q{i}_cmd_rad,tau{i}_nm,tau{i}_ff_nm,temp{i}_c");
     }
-    head += ",wake_late_us,bus_us,compute_us\n";
+    for l in 0..LEGS {
+        head += &format!(",contact{l},foot{l}_x_m,foot{l}_y_m,foot{l}_z_m,foot{l}_fz_plan_n,foot{l}_fz_sensed_n");
+    }
+    head += ",touchdowns_early,touchdowns_late,wake_late_us,bus_us,compute_us\n";
     let mut io_err = None;
     let mut rows = 0u64;
     let report = quad_telemetry::log::read(file, |m| {
@@ -238,6 +241,11 @@ fn export(file: &Path, out: Option<&Path>) -> Result<String, String> {
             let s = &f.input.servos[i];
             line += &format!(",{},{},{},{},{}", s.position_rad, r.q_cmd_rad[i], s.torque_nm, r.tau_ff_nm[i], s.temperature_c);
         }
+        for l in 0..LEGS {
+            let f = r.est_feet_m[l];
+            line += &format!(",{},{},{},{},{},{}", r.contacts[l], f[0], f[1], f[2], r.foot_force_n[l][2], r.est_foot_force_n[l][2]);
+        }
+        line += &format!(",{},{}", r.touchdowns_early, r.touchdowns_late);
         line += &format!(",{},{},{}\n", f.timing.wake_late_ns as f64 * 1e-3, f.timing.bus_ns as f64 * 1e-3, f.timing.compute_ns as f64 * 1e-3);
         rows += 1;
         if let Err(e) = w.write_all(line.as_bytes()) {
