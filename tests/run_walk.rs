@@ -3,7 +3,8 @@
 //! which the controller never sees: `quadd run --sim --lockstep` with the
 //! issue's scenarios — a 60 s trot at 0.5 m/s, a 30 s crawl at 0.1 m/s,
 //! turning in place, walking sideways, a crawl becoming a trot without
-//! stopping, a push while trotting — each ending with a `stop` that stands.
+//! stopping, a push while trotting, a step up onto a block and down into a
+//! hole (touchdown sensed from the servos) — each ending with a `stop` that stands.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -84,6 +85,10 @@ fn a_trot_at_half_a_metre_per_second_for_a_minute() {
     let steps = s["steps"].as_u64().unwrap();
     assert!((470..=490).contains(&steps), "{steps} lift-offs");
     assert!(f(&s["min_height_m"]) > 0.22 && f(&s["max_tilt_rad"]) < 0.15, "{s}");
+    // flat ground: every footfall sensed where it was planned (none early, none late)
+    assert_eq!((&s["touchdowns_early"], &s["touchdowns_late"]), (&Value::from(0), &Value::from(0)), "{s}");
+    // the actuators' work over weight × distance (measured 0.29)
+    assert!((0.1..=0.6).contains(&f(&s["cost_of_transport"])), "{s}");
     stands_at_the_end(&v);
 }
 
@@ -158,5 +163,33 @@ fn a_crawl_becomes_a_trot_without_stopping_and_a_push_while_trotting_is_walked_o
     let push = seg(&v, 14.0);
     assert_eq!(push["state_end"], "walking");
     assert!(push["steps"].as_u64().unwrap() > 0 && f(&push["max_tilt_rad"]) < 0.3, "{push}");
+    stands_at_the_end(&v);
+}
+
+/// Touchdown is sensed, not assumed (the controller never reads the simulator's
+/// contacts): trotting over a 3 cm block the feet land early on its top and the
+/// body rises with them; trotting over a 3 cm hole in the left feet's track the
+/// feet that find no ground at their footfall probe down into it and land late.
+#[test]
+fn a_step_onto_a_3_cm_block_and_into_a_3_cm_hole_are_sensed_and_walked_over() {
+    let body = |world: &str| format!("duration = 18.0\n[world]\n{world}\n{STAND}{}{}", walk(5.0, "trot", [0.3, 0.0, 0.0]), stop(13.0));
+    // across the whole path, 0.6 m long: every foot steps up onto it and down off it
+    let v = run("block", &body("blocks = [{ center = [1.2, 0.0], size = [0.6, 1.0], height = 0.03 }]"));
+    let s = seg(&v, 5.0);
+    let (fwd, side) = travel(s);
+    assert!(fwd / 8.0 >= 0.2 && side.abs() <= 0.1 * fwd, "over the block: {fwd:.3} m forward, {side:.3} m sideways");
+    // four feet up onto it at least once each (the measured run: 21)
+    assert!(s["touchdowns_early"].as_u64().unwrap() >= 4, "{s}");
+    assert!(f(&s["max_tilt_rad"]) < 0.15, "{s}");
+    stands_at_the_end(&v);
+
+    // 0.25 m long and 0.12 m wide under the left feet (y = 0.21 m), 1 m ahead
+    let v = run("hole", &body("holes = [{ center = [1.0, 0.21], size = [0.25, 0.12], depth = 0.03 }]"));
+    let s = seg(&v, 5.0);
+    let (fwd, side) = travel(s);
+    assert!(fwd / 8.0 >= 0.2 && side.abs() <= 0.1 * fwd, "over the hole: {fwd:.3} m forward, {side:.3} m sideways");
+    // both left feet step into it (the measured run: 2)
+    assert!(s["touchdowns_late"].as_u64().unwrap() >= 2, "{s}");
+    assert!(f(&s["max_tilt_rad"]) < 0.15, "{s}");
     stands_at_the_end(&v);
 }

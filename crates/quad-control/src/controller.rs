@@ -208,6 +208,8 @@ pub struct Controller {
     margin_k: f64,
     /// This cycle's planned ground force on each foot (world axes, N; NaN outside foot-space moves).
     foot_force: [[f64; 3]; LEGS],
+    /// Last cycle's: what the servos now answer to.
+    last_foot_force: [[f64; 3]; LEGS],
     /// The robot's centre of mass in the chassis frame (from the last body math).
     com: Vector3<f64>,
     // diagnostic channel
@@ -226,6 +228,8 @@ pub struct Controller {
     touchdowns_late: u64,
     /// Walking: how much higher than the standing ground the feet stand (low-passed), m.
     terrain_z_m: f64,
+    /// Walking: the chassis origin's height as last commanded (ground frame), m.
+    walk_chassis_z_m: f64,
     // counters
     limit_code: [i8; SERVOS],
     limit_code_cycles: u64,
@@ -300,6 +304,7 @@ impl Controller {
             static_margin: f64::NAN,
             margin_k: f64::NAN,
             foot_force: [[f64::NAN; 3]; LEGS],
+            last_foot_force: [[f64::NAN; 3]; LEGS],
             com: Vector3::zeros(),
             diag_seq: 0,
             diag_waiting: None,
@@ -310,6 +315,7 @@ impl Controller {
             touchdowns_early: 0,
             touchdowns_late: 0,
             terrain_z_m: 0.0,
+            walk_chassis_z_m: f64::NAN,
             limit_code: [0; SERVOS],
             limit_code_cycles: 0,
             bus_errors: 0,
@@ -338,6 +344,7 @@ impl Controller {
         };
         self.last_time = Some(t);
         self.cycle += 1;
+        self.last_foot_force = self.foot_force;
         self.foot_force = [[f64::NAN; 3]; LEGS];
         self.bus_errors += input.bus_errors.iter().map(|&n| n as u64).sum::<u64>();
 
@@ -653,6 +660,7 @@ impl Controller {
                         let mut g = Planner::new(self.p.walk, gait, self.footprint, xy, 0.0);
                         g.command(gait, velocity);
                         self.gait = Some(g);
+                        self.walk_chassis_z_m = self.commanded_pose().xyz[2];
                         self.state = State::Walking;
                         self.phase = Phase::Walk;
                     }
@@ -1072,6 +1080,8 @@ impl Controller {
         // height in the ground frame (the settled stance feet's heights plus the
         // legs' measured differences, levelled by the IMU's attitude)
         let (planned, stance) = (planner.feet(), planner.settled());
+        let last_load = self.last_foot_force.map(|f| if f[2].is_finite() { f[2] } else { 0.0 });
+        let chassis_z = self.walk_chassis_z_m;
         let sense: [FootSense; LEGS] = std::array::from_fn(|l| {
             let (mut sum, mut k) = (0.0, 0.0);
             for o in (0..LEGS).filter(|&o| stance[o] && o != l) {
@@ -1079,7 +1089,11 @@ impl Controller {
                 k += 1.0;
             }
             let velocity = self.est.velocity + self.est.rot * (self.est.rate.cross(&self.est.feet[l]) + self.est.feet_vel[l]);
-            FootSense { force_z_n: self.est.foot_force[l].z, height_m: if k > 0.0 { sum / k } else { f64::NAN }, velocity_z_mps: velocity.z }
+            // (last cycle's plan: the load the servos were asked for)
+            let load_z_n = self.est.foot_force[l].z + if stance[l] || planner.contacts()[l] { last_load[l] } else { 0.0 };
+            // no settled foot to measure from (a trot's pair has just landed): from the chassis, where it was sent
+            let height_m = if k > 0.0 { sum / k } else { chassis_z + (self.est.rot * self.est.feet[l]).z };
+            FootSense { force_z_n: self.est.foot_force[l].z, load_z_n, height_m, velocity_z_mps: velocity.z }
         });
         let counts = (planner.lift_offs, planner.touchdowns_early, planner.touchdowns_late);
         let out = planner.step(dt, measured, self.com.xy(), &sense);
@@ -1094,6 +1108,7 @@ impl Controller {
         pose.xyz[1] = out.xy.y;
         pose.xyz[2] += self.terrain_z_m;
         pose.rpy[2] += out.heading;
+        self.walk_chassis_z_m = pose.xyz[2];
         let v = Vector3::new(out.velocity_world[0], out.velocity_world[1], (self.posture.xyz[2] - before.xyz[2] + self.terrain_z_m - terrain_before) / dt);
         let w = Vector3::new((self.posture.rpy[0] - before.rpy[0]) / dt, (self.posture.rpy[1] - before.rpy[1]) / dt, (self.posture.rpy[2] - before.rpy[2]) / dt + out.velocity_world[2]);
         self.contacts = out.feet.map(|f| f.in_contact);

@@ -32,8 +32,9 @@
 //! step up), where it is. A foot that
 //! reaches its planned footfall stands there, loaded, and is checked for
 //! `touchdown_verify_s`: measured higher than planned (it landed on something
-//! and the path went on into it) it stands where it is; measured lower (the
-//! load pushes it into a hole, down a step) it is unloaded and goes on down at
+//! and the path went on into it: the servos push beyond the plan) it stands
+//! where it is; carrying less than `touchdown_force_n` and not measured at
+//! its footfall (a hole, a step down, an edge it slid off) it is unloaded and goes on down at
 //! `probe_speed_mps`, at most `probe_depth_m`, until it feels the ground (late).
 //! A foot always stands where it was found, so the body math carries the robot
 //! on the ground there is; a probing foot keeps the next pair (trot) or the
@@ -67,6 +68,8 @@ struct Swing {
 pub struct FootSense {
     /// Vertical force on the sole beyond the plan's, N (NaN: unknown, nothing sensed).
     pub force_z_n: f64,
+    /// The whole vertical force on it: the plan's share of the weight and the above, N.
+    pub load_z_n: f64,
     /// The sole's height in the ground frame as the legs measure it from the
     /// stance feet (NaN: unknown), m. Only the height: the horizontal position
     /// is the plan's (a foot lands where it was sent; the yaw that would turn
@@ -78,7 +81,7 @@ pub struct FootSense {
 
 impl Default for FootSense {
     fn default() -> Self {
-        FootSense { force_z_n: f64::NAN, height_m: f64::NAN, velocity_z_mps: f64::NAN }
+        FootSense { force_z_n: f64::NAN, load_z_n: f64::NAN, height_m: f64::NAN, velocity_z_mps: f64::NAN }
     }
 }
 
@@ -86,6 +89,10 @@ impl Default for FootSense {
 /// down (slower than this, m/s): a foot the servos' lag still carries down
 /// feels the same force in the air.
 const LANDED_MAX_DESCENT_MPS: f64 = 0.1;
+
+/// A foot put down is judged to carry its load (or not) this long after, s:
+/// the servos take a few cycles to build it.
+const LOAD_BUILD_S: f64 = 0.03;
 
 /// The crawl's schedule: shifting the body before `leg` swings, or swinging it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -369,19 +376,22 @@ impl Planner {
         for l in 0..LEGS {
             let known = sense[l].height_m.is_finite();
             let Some(mut s) = self.swing[l] else {
-                // a foot on its planned footfall, checked
+                // a foot on its planned footfall, checked: pressed into something
+                // above it (the servos push beyond the plan) it stands where it is;
+                // carrying nothing below it, it is unloaded and probes down
                 if self.verify_s[l] > 0.0 {
                     self.verify_s[l] -= dt;
                     let planned_z = self.feet[l].z;
+                    let pressed = sense[l].force_z_n > p.touchdown_force_n;
+                    // (the load takes the servos a few cycles to build: judged after LOAD_BUILD_S)
+                    let unsupported = p.touchdown_verify_s - self.verify_s[l] >= LOAD_BUILD_S && sense[l].load_z_n < p.touchdown_force_n;
                     // (a foot the servos' lag has not brought down yet is above its
                     // footfall for a moment: only one still above at the check's end is on something)
-                    if known && self.verify_s[l] <= 1e-9 && sense[l].height_m > planned_z + p.touchdown_tolerance_m {
-                        // on something higher: it stands there
+                    if known && pressed && self.verify_s[l] <= 1e-9 && sense[l].height_m > planned_z + p.touchdown_tolerance_m {
                         self.land(l, Vector3::new(self.feet[l].x, self.feet[l].y, sense[l].height_m), planned_z);
-                    } else if known && sense[l].height_m < planned_z - p.touchdown_tolerance_m {
-                        // nothing under it: unloaded, it feels on down
+                    } else if unsupported && !(known && sense[l].height_m > planned_z - p.touchdown_tolerance_m) {
                         self.verify_s[l] = 0.0;
-                        let at = Vector3::new(self.feet[l].x, self.feet[l].y, sense[l].height_m);
+                        let at = Vector3::new(self.feet[l].x, self.feet[l].y, if known { sense[l].height_m.min(planned_z) } else { planned_z });
                         self.swing[l] = Some(Swing { from: at, elapsed: 0.0, duration: 0.0, last: at, probe: Some(at), probe_m: 0.0 });
                     }
                 }
@@ -571,5 +581,122 @@ impl Planner {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn walk_params() -> Walk {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/quad_v2.toml");
+        quad_config::RobotConfig::load(&path).expect("the shipped configuration loads").walk
+    }
+
+    fn planner() -> Planner {
+        let feet = [Vector3::new(0.3, -0.2, 0.0), Vector3::new(0.3, 0.2, 0.0), Vector3::new(-0.3, -0.2, 0.0), Vector3::new(-0.3, 0.2, 0.0)];
+        let mut p = Planner::new(walk_params(), Gait::Trot, feet, Vector2::zeros(), 0.0);
+        p.command(Gait::Trot, [0.3, 0.0, 0.0]);
+        p
+    }
+
+    /// What the servos would say of a foot standing on the ground at `z` and carrying its load.
+    fn standing(z: f64) -> FootSense {
+        FootSense { force_z_n: 0.0, load_z_n: 70.0, height_m: z, velocity_z_mps: 0.0 }
+    }
+
+    /// Steps until leg 0 is in the air (the trot lifts pair 0 first), then through its swing,
+    /// sensing with `swing_sense(tau)` while it swings; returns the cycles run.
+    fn swing_leg0(p: &mut Planner, dt: f64, swing_sense: &dyn Fn(f64) -> FootSense, max_cycles: usize) -> usize {
+        let mut tau = 0.0;
+        for k in 0..max_cycles {
+            let mut sense = [standing(0.0); LEGS];
+            if let Some(s) = p.swing[0] {
+                tau = s.elapsed / s.duration;
+                sense[0] = swing_sense(tau);
+            } else if tau > 0.0 {
+                return k;
+            }
+            p.step(dt, [0.0; 3], Vector2::zeros(), &sense);
+        }
+        max_cycles
+    }
+
+    #[test]
+    fn a_foot_that_feels_the_ground_and_stops_past_the_sensing_point_lands_early_where_it_is() {
+        let (mut p, dt) = (planner(), 0.0025);
+        let from = p.p.touchdown_sense_from;
+        // a block 3 cm high: felt from 80 % of the swing on, the foot stopped there
+        let on_block = |tau: f64| {
+            if tau >= 0.8 {
+                FootSense { force_z_n: 40.0, load_z_n: 40.0, height_m: 0.03, velocity_z_mps: 0.0 }
+            } else {
+                FootSense { force_z_n: 5.0, load_z_n: 5.0, height_m: 0.05, velocity_z_mps: -0.5 }
+            }
+        };
+        assert!(from < 0.8);
+        let cycles = swing_leg0(&mut p, dt, &on_block, 400);
+        assert!(cycles < 400 && p.swing[0].is_none());
+        assert!((p.feet[0].z - 0.03).abs() < 1e-12, "stands where it was found: {}", p.feet[0].z);
+        assert_eq!((p.touchdowns_early, p.touchdowns_late), (1, 0));
+    }
+
+    #[test]
+    fn force_without_stopping_is_not_a_touchdown() {
+        let (mut p, dt) = (planner(), 0.0025);
+        // the servos' lag: a large force while the foot still goes down fast
+        let lagging = |_: f64| FootSense { force_z_n: 60.0, load_z_n: 60.0, height_m: 0.02, velocity_z_mps: -0.6 };
+        swing_leg0(&mut p, dt, &lagging, 400);
+        // it reached its footfall on the plan's time and stands there: no early touchdown
+        assert_eq!(p.touchdowns_early, 0);
+    }
+
+    #[test]
+    fn a_footfall_with_no_ground_under_it_probes_down_and_lands_late() {
+        let (mut p, dt) = (planner(), 0.0025);
+        // the swing meets nothing; once down, the foot carries nothing and sinks 3 cm below its footfall
+        let air = |_: f64| FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: 0.01, velocity_z_mps: -0.3 };
+        swing_leg0(&mut p, dt, &air, 400);
+        assert!(p.swing[0].is_none() && p.verify_s[0] > 0.0, "put down on its footfall, under check");
+        let mut probed = false;
+        for _ in 0..200 {
+            let mut sense = [standing(0.0); LEGS];
+            sense[0] = match p.swing[0] {
+                // probing: it meets the hole's floor 3 cm down
+                Some(s) if s.probe.is_some() => {
+                    probed = true;
+                    let z = s.probe.unwrap().z - s.probe_m;
+                    if z <= -0.03 {
+                        FootSense { force_z_n: 40.0, load_z_n: 40.0, height_m: -0.03, velocity_z_mps: 0.0 }
+                    } else {
+                        FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: z, velocity_z_mps: -0.3 }
+                    }
+                }
+                _ if !probed => FootSense { force_z_n: -70.0, load_z_n: 0.0, height_m: -0.02, velocity_z_mps: -0.2 },
+                _ => standing(-0.03),
+            };
+            p.step(dt, [0.0; 3], Vector2::zeros(), &sense);
+            if probed && p.swing[0].is_none() {
+                break;
+            }
+        }
+        assert!(probed && p.swing[0].is_none());
+        assert!(p.feet[0].z <= -0.025, "stands on the hole's floor: {}", p.feet[0].z);
+        assert_eq!((p.touchdowns_early, p.touchdowns_late), (0, 1));
+    }
+
+    #[test]
+    fn on_flat_ground_every_footfall_stands_as_planned() {
+        let (mut p, dt) = (planner(), 0.0025);
+        for _ in 0..2000 {
+            let sense: [FootSense; LEGS] = std::array::from_fn(|l| match p.swing[l] {
+                Some(_) => FootSense { force_z_n: 5.0, load_z_n: 5.0, height_m: 0.02, velocity_z_mps: -0.3 },
+                None => standing(0.0),
+            });
+            p.step(dt, [0.3, 0.0, 0.0], Vector2::zeros(), &sense);
+        }
+        assert!(p.lift_offs > 30);
+        assert_eq!((p.touchdowns_early, p.touchdowns_late), (0, 0));
+        assert!(p.feet.iter().all(|f| f.z.abs() < 1e-12));
     }
 }
