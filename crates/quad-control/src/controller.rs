@@ -1082,18 +1082,22 @@ impl Controller {
         let (planned, stance) = (planner.feet(), planner.settled());
         let last_load = self.last_foot_force.map(|f| if f[2].is_finite() { f[2] } else { 0.0 });
         let chassis_z = self.walk_chassis_z_m;
+        let (roll, pitch, _) = self.est.rpy();
+        let levelled = *Rotation3::from_euler_angles(roll, pitch, self.posture.rpy[2] + planner.heading).matrix();
         let sense: [FootSense; LEGS] = std::array::from_fn(|l| {
-            let (mut sum, mut k) = (0.0, 0.0);
+            let (mut sum, mut sum_xy, mut k) = (0.0, nalgebra::Vector2::zeros(), 0.0);
             for o in (0..LEGS).filter(|&o| stance[o] && o != l) {
                 sum += planned[o].z + (self.est.rot * (self.est.feet[l] - self.est.feet[o])).z;
+                sum_xy += planned[o].xy() + (levelled * (self.est.feet[l] - self.est.feet[o])).xy();
                 k += 1.0;
             }
+            let xy = if k > 0.0 { sum_xy / k } else { nalgebra::Vector2::repeat(f64::NAN) };
             let velocity = self.est.velocity + self.est.rot * (self.est.rate.cross(&self.est.feet[l]) + self.est.feet_vel[l]);
             // (last cycle's plan: the load the servos were asked for)
             let load_z_n = self.est.foot_force[l].z + if stance[l] || planner.contacts()[l] { last_load[l] } else { 0.0 };
             // no settled foot to measure from (a trot's pair has just landed): from the chassis, where it was sent
             let height_m = if k > 0.0 { sum / k } else { chassis_z + (self.est.rot * self.est.feet[l]).z };
-            FootSense { force_z_n: self.est.foot_force[l].z, load_z_n, height_m, velocity_z_mps: velocity.z }
+            FootSense { force_z_n: self.est.foot_force[l].z, load_z_n, height_m, velocity_z_mps: velocity.z, xy }
         });
         let counts = (planner.lift_offs, planner.touchdowns_early, planner.touchdowns_late);
         let out = planner.step(dt, measured, self.com.xy(), &sense);

@@ -36,7 +36,10 @@
 //! where it is; carrying less than `touchdown_force_n` and not measured at
 //! its footfall (a hole, a step down, an edge it slid off) it is unloaded and goes on down at
 //! `probe_speed_mps`, at most `probe_depth_m`, until it feels the ground (late).
-//! A foot always stands where it was found, so the body math carries the robot
+//! A settled footfall carrying its load also takes the horizontal position the
+//! settled feet measure it at (the servos' lag lands a foot a centimetre or two
+//! off its path; four feet planned where they are not strain the legs against
+//! each other). A foot always stands where it was found, so the body math carries the robot
 //! on the ground there is; a probing foot keeps the next pair (trot) or the
 //! next shift (crawl) waiting.
 //!
@@ -77,11 +80,13 @@ pub struct FootSense {
     pub height_m: f64,
     /// The sole's vertical velocity, world frame (NaN: unknown), m/s.
     pub velocity_z_mps: f64,
+    /// Where the sole is horizontally, measured from settled feet (NaN: none settled), ground frame.
+    pub xy: Vector2<f64>,
 }
 
 impl Default for FootSense {
     fn default() -> Self {
-        FootSense { force_z_n: f64::NAN, load_z_n: f64::NAN, height_m: f64::NAN, velocity_z_mps: f64::NAN }
+        FootSense { force_z_n: f64::NAN, load_z_n: f64::NAN, height_m: f64::NAN, velocity_z_mps: f64::NAN, xy: Vector2::repeat(f64::NAN) }
     }
 }
 
@@ -387,6 +392,12 @@ impl Planner {
                     let unsupported = p.touchdown_verify_s - self.verify_s[l] >= LOAD_BUILD_S && sense[l].load_z_n < p.touchdown_force_n;
                     // (a foot the servos' lag has not brought down yet is above its
                     // footfall for a moment: only one still above at the check's end is on something)
+                    if self.verify_s[l] <= 1e-9 && sense[l].load_z_n >= p.touchdown_force_n && sense[l].xy.iter().all(|v| v.is_finite()) {
+                        // settled and carrying: where it stands, as the settled feet measure it
+                        // (the servos' lag lands a foot off its path by a centimetre or more)
+                        self.feet[l].x = sense[l].xy.x;
+                        self.feet[l].y = sense[l].xy.y;
+                    }
                     if known && pressed && self.verify_s[l] <= 1e-9 && sense[l].height_m > planned_z + p.touchdown_tolerance_m {
                         self.land(l, Vector3::new(self.feet[l].x, self.feet[l].y, sense[l].height_m), planned_z);
                     } else if unsupported && !(known && sense[l].height_m > planned_z - p.touchdown_tolerance_m) {
@@ -602,7 +613,7 @@ mod tests {
 
     /// What the servos would say of a foot standing on the ground at `z` and carrying its load.
     fn standing(z: f64) -> FootSense {
-        FootSense { force_z_n: 0.0, load_z_n: 70.0, height_m: z, velocity_z_mps: 0.0 }
+        FootSense { force_z_n: 0.0, load_z_n: 70.0, height_m: z, velocity_z_mps: 0.0, xy: Vector2::repeat(f64::NAN) }
     }
 
     /// Steps until leg 0 is in the air (the trot lifts pair 0 first), then through its swing,
@@ -629,9 +640,9 @@ mod tests {
         // a block 3 cm high: felt from 80 % of the swing on, the foot stopped there
         let on_block = |tau: f64| {
             if tau >= 0.8 {
-                FootSense { force_z_n: 40.0, load_z_n: 40.0, height_m: 0.03, velocity_z_mps: 0.0 }
+                FootSense { force_z_n: 40.0, load_z_n: 40.0, height_m: 0.03, velocity_z_mps: 0.0, xy: Vector2::repeat(f64::NAN) }
             } else {
-                FootSense { force_z_n: 5.0, load_z_n: 5.0, height_m: 0.05, velocity_z_mps: -0.5 }
+                FootSense { force_z_n: 5.0, load_z_n: 5.0, height_m: 0.05, velocity_z_mps: -0.5, xy: Vector2::repeat(f64::NAN) }
             }
         };
         assert!(from < 0.8);
@@ -645,7 +656,7 @@ mod tests {
     fn force_without_stopping_is_not_a_touchdown() {
         let (mut p, dt) = (planner(), 0.0025);
         // the servos' lag: a large force while the foot still goes down fast
-        let lagging = |_: f64| FootSense { force_z_n: 60.0, load_z_n: 60.0, height_m: 0.02, velocity_z_mps: -0.6 };
+        let lagging = |_: f64| FootSense { force_z_n: 60.0, load_z_n: 60.0, height_m: 0.02, velocity_z_mps: -0.6, xy: Vector2::repeat(f64::NAN) };
         swing_leg0(&mut p, dt, &lagging, 400);
         // it reached its footfall on the plan's time and stands there: no early touchdown
         assert_eq!(p.touchdowns_early, 0);
@@ -655,7 +666,7 @@ mod tests {
     fn a_footfall_with_no_ground_under_it_probes_down_and_lands_late() {
         let (mut p, dt) = (planner(), 0.0025);
         // the swing meets nothing; once down, the foot carries nothing and sinks 3 cm below its footfall
-        let air = |_: f64| FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: 0.01, velocity_z_mps: -0.3 };
+        let air = |_: f64| FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: 0.01, velocity_z_mps: -0.3, xy: Vector2::repeat(f64::NAN) };
         swing_leg0(&mut p, dt, &air, 400);
         assert!(p.swing[0].is_none() && p.verify_s[0] > 0.0, "put down on its footfall, under check");
         let mut probed = false;
@@ -667,12 +678,12 @@ mod tests {
                     probed = true;
                     let z = s.probe.unwrap().z - s.probe_m;
                     if z <= -0.03 {
-                        FootSense { force_z_n: 40.0, load_z_n: 40.0, height_m: -0.03, velocity_z_mps: 0.0 }
+                        FootSense { force_z_n: 40.0, load_z_n: 40.0, height_m: -0.03, velocity_z_mps: 0.0, xy: Vector2::repeat(f64::NAN) }
                     } else {
-                        FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: z, velocity_z_mps: -0.3 }
+                        FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: z, velocity_z_mps: -0.3, xy: Vector2::repeat(f64::NAN) }
                     }
                 }
-                _ if !probed => FootSense { force_z_n: -70.0, load_z_n: 0.0, height_m: -0.02, velocity_z_mps: -0.2 },
+                _ if !probed => FootSense { force_z_n: -70.0, load_z_n: 0.0, height_m: -0.02, velocity_z_mps: -0.2, xy: Vector2::repeat(f64::NAN) },
                 _ => standing(-0.03),
             };
             p.step(dt, [0.0; 3], Vector2::zeros(), &sense);
@@ -686,11 +697,28 @@ mod tests {
     }
 
     #[test]
+    fn a_settled_footfall_stands_where_the_other_feet_measure_it() {
+        let (mut p, dt) = (planner(), 0.0025);
+        let air = |_: f64| FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: 0.02, velocity_z_mps: -0.3, xy: Vector2::repeat(f64::NAN) };
+        swing_leg0(&mut p, dt, &air, 400);
+        let planned = p.feet[0];
+        // down and carrying its load, 2 cm inside where it was sent
+        let at = planned.xy() + Vector2::new(0.0, 0.02);
+        while p.verify_s[0] > 0.0 {
+            let mut sense = [standing(0.0); LEGS];
+            sense[0] = FootSense { xy: at, ..standing(0.0) };
+            p.step(dt, [0.0; 3], Vector2::zeros(), &sense);
+        }
+        assert!((p.feet[0].xy() - at).norm() < 1e-12, "{:?} vs {at:?}", p.feet[0]);
+        assert_eq!((p.touchdowns_early, p.touchdowns_late), (0, 0));
+    }
+
+    #[test]
     fn on_flat_ground_every_footfall_stands_as_planned() {
         let (mut p, dt) = (planner(), 0.0025);
         for _ in 0..2000 {
             let sense: [FootSense; LEGS] = std::array::from_fn(|l| match p.swing[l] {
-                Some(_) => FootSense { force_z_n: 5.0, load_z_n: 5.0, height_m: 0.02, velocity_z_mps: -0.3 },
+                Some(_) => FootSense { force_z_n: 5.0, load_z_n: 5.0, height_m: 0.02, velocity_z_mps: -0.3, xy: Vector2::repeat(f64::NAN) },
                 None => standing(0.0),
             });
             p.step(dt, [0.3, 0.0, 0.0], Vector2::zeros(), &sense);
