@@ -38,12 +38,27 @@ def scenario(gait, v, walk_s, world="", push=None, push_at=None, stand_only=Fals
     return "\n".join(lines) + "\n"
 
 
-def run(quadd, text):
+def fast_config(d):
+    """The shipped configuration with the operator's speed bound raised to what the trot's
+    timing and reach allow (0.96 m/s), so that the sweep finds where the robot, not the bound, gives out."""
+    src = open(os.path.join(ROOT, "config/quad_v2.toml")).read()
+    old = "max_velocity = [0.5, 0.25, 1.0]"
+    if old not in src:
+        sys.exit("config/quad_v2.toml: teleop.max_velocity is not the one this script raises")
+    with open(os.path.join(d, "quad_v2.toml"), "w") as f:
+        f.write(src.replace(old, "max_velocity = [1.0, 0.5, 2.0]"))
+    with open(os.path.join(ROOT, "config/quad_v2.urdf")) as u, open(os.path.join(d, "quad_v2.urdf"), "w") as f:
+        f.write(u.read())
+    return os.path.join(d, "quad_v2.toml")
+
+
+def run(quadd, text, config=None):
     with tempfile.TemporaryDirectory() as d:
         s, j = os.path.join(d, "s.toml"), os.path.join(d, "s.json")
         with open(s, "w") as f:
             f.write(text)
-        r = subprocess.run([quadd, "run", "--sim", "--lockstep", "--quiet", "--scenario", s, "--summary-json", j], cwd=ROOT, capture_output=True, text=True)
+        cfg = ["--config", config] if config else []
+        r = subprocess.run([quadd, "run", *cfg, "--sim", "--lockstep", "--quiet", "--scenario", s, "--summary-json", j], cwd=ROOT, capture_output=True, text=True)
         if not os.path.exists(j):
             sys.exit(f"quadd failed: {r.stderr}")
         with open(j) as f:
@@ -89,13 +104,15 @@ def main():
     head = "| run | speed (m/s, truth) | cost of transport | min K (m) | max tilt (rad) | touchdowns early/late | result |\n|---|---|---|---|---|---|---|"
 
     if want("trot-speed"):
-        print("Trot, forward, 20 s on flat ground:\n\n" + head)
-        for v in (0.5, 0.6, 0.7, 0.8, 0.9, 0.96):
-            print(walk_row(f"trot {v} m/s", run(a.quadd, scenario("trot", (v, 0, 0), 20.0))))
+        print("Trot, forward, 20 s on flat ground (teleop.max_velocity raised to 1 m/s for the sweep):\n\n" + head)
+        with tempfile.TemporaryDirectory() as d:
+            cfg = fast_config(d)
+            for v in (0.5, 0.6, 0.7, 0.8, 0.9, 0.96):
+                print(walk_row(f"trot {v} m/s", run(a.quadd, scenario("trot", (v, 0, 0), 20.0), cfg)))
         print()
     if want("crawl-speed"):
         print("Crawl, forward, 30 s on flat ground:\n\n" + head)
-        for v in (0.05, 0.08, 0.1, 0.107):
+        for v in (0.05, 0.08, 0.1, 0.106):
             print(walk_row(f"crawl {v} m/s", run(a.quadd, scenario("crawl", (v, 0, 0), 30.0))))
         print()
     if want("terrain"):

@@ -305,6 +305,11 @@ pub struct Stand {
     /// Gain (1/s) and bound (m) of the slow correction of the commanded height.
     pub height_correction_per_s: f64,
     pub height_correction_max_m: f64,
+    /// Balance, standing and walking: a moment about the horizontal axes that
+    /// the stance feet add, −kp·(attitude error) − kd·(rate error), from the
+    /// IMU (N·m/rad, N·m·s/rad); 0 leaves the attitude to the servos' stiffness.
+    pub attitude_kp_nm_per_rad: f64,
+    pub attitude_kd_nm_s_per_rad: f64,
 }
 
 /// Walking: the gaits' timing, the swing, foot placement, the velocity's rate limits.
@@ -599,6 +604,8 @@ impl RobotConfig {
         within("stand.max_pitch_rad", st.max_pitch_rad, 0.0, 0.5, "rad")?;
         within("stand.max_yaw_rad", st.max_yaw_rad, 0.0, 0.8, "rad")?;
         within("stand.height_correction_max_m", st.height_correction_max_m, 0.0, 0.1, "m")?;
+        within("stand.attitude_kp_nm_per_rad", st.attitude_kp_nm_per_rad, 0.0, 1000.0, "N·m/rad")?;
+        within("stand.attitude_kd_nm_s_per_rad", st.attitude_kd_nm_s_per_rad, 0.0, 100.0, "N·m·s/rad")?;
         within("safety.max_tilt_rad", sf.max_tilt_rad, 0.05, 1.5, "rad")?;
         within("safety.min_cell_v", sf.min_cell_v, 2.5, 4.2, "V")?;
         within("homing.timeout_s", h.timeout_s, 0.1, 120.0, "s")?;

@@ -880,7 +880,7 @@ impl Controller {
                 let pose = Pose { xyz: lerp(&from.xyz, &to.xyz, s), rpy: lerp(&from.rpy, &to.rpy, s) };
                 let d = |a: &[f64; 3], b: &[f64; 3], k: f64| Vector3::new(k * (b[0] - a[0]), k * (b[1] - a[1]), k * (b[2] - a[2]));
                 let feet = self.footprint.map(|p| FootWorld { position: p, in_contact: true, ..Default::default() });
-                let cmds = self.foot_commands(&pose, &feet, &d(&from.xyz, &to.xyz, sd), &d(&from.rpy, &to.rpy, sd), &d(&from.xyz, &to.xyz, sdd), &d(&from.rpy, &to.rpy, sdd))?;
+                let cmds = self.foot_commands(&pose, &feet, &d(&from.xyz, &to.xyz, sd), &d(&from.rpy, &to.rpy, sd), &d(&from.xyz, &to.xyz, sdd), &d(&from.rpy, &to.rpy, sdd), false)?;
                 self.posture = pose;
                 if el >= duration {
                     self.next_stage(t, stage, to);
@@ -1008,7 +1008,7 @@ impl Controller {
             }
         }
         self.contacts = feet.map(|f| f.in_contact);
-        let cmds = self.foot_commands(&pose, &feet, &v, &w, &Vector3::zeros(), &Vector3::zeros())?;
+        let cmds = self.foot_commands(&pose, &feet, &v, &w, &Vector3::zeros(), &Vector3::zeros(), true)?;
         self.stability_step(&pose);
         Ok(cmds)
     }
@@ -1116,7 +1116,7 @@ impl Controller {
         let v = Vector3::new(out.velocity_world[0], out.velocity_world[1], (self.posture.xyz[2] - before.xyz[2] + self.terrain_z_m - terrain_before) / dt);
         let w = Vector3::new((self.posture.rpy[0] - before.rpy[0]) / dt, (self.posture.rpy[1] - before.rpy[1]) / dt, (self.posture.rpy[2] - before.rpy[2]) / dt + out.velocity_world[2]);
         self.contacts = out.feet.map(|f| f.in_contact);
-        let cmds = self.foot_commands(&pose, &out.feet, &v, &w, &Vector3::zeros(), &Vector3::zeros())?;
+        let cmds = self.foot_commands(&pose, &out.feet, &v, &w, &Vector3::zeros(), &Vector3::zeros(), true)?;
         if out.done {
             // standing again: the ground frame moves under the chassis, turned by the heading walked
             let (c, s) = (out.heading.cos(), out.heading.sin());
@@ -1144,7 +1144,23 @@ impl Controller {
     /// Foot-space commands: the chassis at `pose` (ground frame) moving with
     /// the given rates (world linear, Euler-angle rates: small angles), the feet
     /// on the footprint, the weight shared among them.
-    fn foot_commands(&mut self, pose: &Pose, feet: &[FootWorld; LEGS], v: &Vector3<f64>, w: &Vector3<f64>, a: &Vector3<f64>, wd: &Vector3<f64>) -> Result<[Cmd; SERVOS], FaultCause> {
+    /// Balance: the moment (world axes, about the horizontal ones only) that turns
+    /// the chassis back to its commanded roll and pitch, from the IMU; none without it.
+    fn balance_moment(&self, pose: &Pose, w_cmd: &Vector3<f64>) -> Vector3<f64> {
+        let st = &self.p.stand;
+        if !self.p.imu_available || self.est.specific_force.is_none() {
+            return Vector3::zeros();
+        }
+        // the attitude error, world axes: the rotation from commanded to measured (small angles)
+        let err = rotation(&pose.rpy).transpose() * self.est.rot;
+        let e = rotation(&pose.rpy) * Vector3::new(err[(2, 1)] - err[(1, 2)], err[(0, 2)] - err[(2, 0)], err[(1, 0)] - err[(0, 1)]) * 0.5;
+        let rate = self.est.rot * self.est.rate - w_cmd;
+        let m = -st.attitude_kp_nm_per_rad * e - st.attitude_kd_nm_s_per_rad * rate;
+        if m.iter().all(|x| x.is_finite()) { Vector3::new(m.x, m.y, 0.0) } else { Vector3::zeros() }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn foot_commands(&mut self, pose: &Pose, feet: &[FootWorld; LEGS], v: &Vector3<f64>, w: &Vector3<f64>, a: &Vector3<f64>, wd: &Vector3<f64>, balance: bool) -> Result<[Cmd; SERVOS], FaultCause> {
         let rot = rotation(&pose.rpy);
         let rt = rot.transpose();
         let g = self.p.gravity_mps2;
@@ -1152,7 +1168,11 @@ impl Controller {
         let chassis = ChassisState { pose: Se3::new(rot, Vector3::from(pose.xyz)), twist: stack(w, &(rt * v)), twist_rate: stack(wd, &(rt * a)) };
         // the weight acts at the centre of mass (last cycle's), not at the chassis origin
         let f = rt * weight;
-        let input = BodyInput { chassis, feet: *feet, wrench: stack(&self.com.cross(&f), &f), gravity_world: Vector3::new(0.0, 0.0, -g) };
+        let mut moment = self.com.cross(&f);
+        if balance {
+            moment += rt * self.balance_moment(pose, w);
+        }
+        let input = BodyInput { chassis, feet: *feet, wrench: stack(&moment, &f), gravity_world: Vector3::new(0.0, 0.0, -g) };
         let out = self.body.compute(&input).map_err(|e| match e {
             BodyError::Kinematics(k) => FaultCause::Kinematics { leg: kin_leg(&k) },
             BodyError::NonFinite(what) => FaultCause::NonFinite { what },
