@@ -3,7 +3,7 @@
 //!
 //! ```toml
 //! duration = 16.0              # s; the run ends here, with no automatic shutdown
-//! [world]                      # optional: friction, payload_kg, slope_deg, seed, blocks, holes
+//! [world]                      # optional: friction, payload_kg, slope_deg (> 0: downhill along +x), seed, blocks, holes
 //! blocks = [{ center = [0.5, 0.0], size = [0.4, 1.0], height = 0.03 }]   # m, ground frame
 //! holes = [{ center = [0.8, 0.2], size = [0.15, 0.15], depth = 0.03 }]
 //! [[at]]
@@ -42,6 +42,7 @@ struct RawScenario {
 pub struct World {
     pub friction: Option<f64>,
     pub payload_kg: Option<f64>,
+    /// The ground tilted about the world's y axis, degrees: positive goes downhill walking +x.
     pub slope_deg: Option<f64>,
     pub seed: Option<u64>,
     /// Raised rectangles on the ground, and sunk ones (axis-aligned, the ground's frame).
