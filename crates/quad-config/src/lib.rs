@@ -538,7 +538,8 @@ impl RobotConfig {
             ("walk.recovery_step_m", wk.recovery_step_m, 0.0, 0.2),
             ("walk.touchdown_sense_from", wk.touchdown_sense_from, 0.3, 1.0),
             ("walk.touchdown_force_n", wk.touchdown_force_n, 1.0, 200.0),
-            ("walk.touchdown_verify_s", wk.touchdown_verify_s, 0.0, 0.5),
+            // (the load a footfall carries is judged 0.03 s after it lands: a shorter check judges nothing)
+            ("walk.touchdown_verify_s", wk.touchdown_verify_s, 0.03, 0.5),
             ("walk.probe_speed_mps", wk.probe_speed_mps, 0.01, 1.0),
             ("walk.probe_depth_m", wk.probe_depth_m, 0.0, 0.15),
             ("walk.touchdown_tolerance_m", wk.touchdown_tolerance_m, 0.001, 0.05),

@@ -226,6 +226,7 @@ pub struct Controller {
     /// Touchdowns sensed above / below the planned footfall, over the run.
     touchdowns_early: u64,
     touchdowns_late: u64,
+    ground_not_found: u64,
     /// Walking: how much higher than the standing ground the feet stand (low-passed), m.
     terrain_z_m: f64,
     /// Walking: the chassis origin's height as last commanded (ground frame), m.
@@ -314,6 +315,7 @@ impl Controller {
             lift_offs: 0,
             touchdowns_early: 0,
             touchdowns_late: 0,
+            ground_not_found: 0,
             terrain_z_m: 0.0,
             walk_chassis_z_m: f64::NAN,
             limit_code: [0; SERVOS],
@@ -438,6 +440,7 @@ impl Controller {
             lift_offs: self.lift_offs,
             touchdowns_early: self.touchdowns_early,
             touchdowns_late: self.touchdowns_late,
+            ground_not_found: self.ground_not_found,
             bus_errors: self.bus_errors,
         }
     }
@@ -660,6 +663,7 @@ impl Controller {
                         let mut g = Planner::new(self.p.walk, gait, self.footprint, xy, 0.0);
                         g.command(gait, velocity);
                         self.gait = Some(g);
+                        self.terrain_z_m = 0.0;
                         self.walk_chassis_z_m = self.commanded_pose().xyz[2];
                         self.state = State::Walking;
                         self.phase = Phase::Walk;
@@ -1099,11 +1103,12 @@ impl Controller {
             let height_m = if k > 0.0 { sum / k } else { chassis_z + (self.est.rot * self.est.feet[l]).z };
             FootSense { force_z_n: self.est.foot_force[l].z, load_z_n, height_m, velocity_z_mps: velocity.z, xy }
         });
-        let counts = (planner.lift_offs, planner.touchdowns_early, planner.touchdowns_late);
+        let counts = (planner.lift_offs, planner.touchdowns_early, planner.touchdowns_late, planner.ground_not_found);
         let out = planner.step(dt, measured, self.com.xy(), &sense);
         self.lift_offs += planner.lift_offs - counts.0;
         self.touchdowns_early += planner.touchdowns_early - counts.1;
         self.touchdowns_late += planner.touchdowns_late - counts.2;
+        self.ground_not_found += planner.ground_not_found - counts.3;
         // the body follows the ground the feet found (a step up, a step down)
         let terrain_before = self.terrain_z_m;
         self.terrain_z_m += (out.ground_z_m - self.terrain_z_m) * (dt / TERRAIN_FOLLOW_S).min(1.0);
@@ -1141,9 +1146,6 @@ impl Controller {
         Ok(cmds)
     }
 
-    /// Foot-space commands: the chassis at `pose` (ground frame) moving with
-    /// the given rates (world linear, Euler-angle rates: small angles), the feet
-    /// on the footprint, the weight shared among them.
     /// Balance: the moment (world axes, about the horizontal ones only) that turns
     /// the chassis back to its commanded roll and pitch, from the IMU; none without it.
     fn balance_moment(&self, pose: &Pose, w_cmd: &Vector3<f64>) -> Vector3<f64> {
@@ -1151,14 +1153,22 @@ impl Controller {
         if !self.p.imu_available || self.est.specific_force.is_none() {
             return Vector3::zeros();
         }
+        // the measured attitude in the plan's frame: the IMU's roll and pitch, the
+        // commanded yaw (the IMU's yaw is not the ground frame's: it drifts, and the
+        // frame turns with every stop)
+        let (roll, pitch, _) = self.est.rpy();
+        let measured = *Rotation3::from_euler_angles(roll, pitch, pose.rpy[2]).matrix();
         // the attitude error, world axes: the rotation from commanded to measured (small angles)
-        let err = rotation(&pose.rpy).transpose() * self.est.rot;
+        let err = rotation(&pose.rpy).transpose() * measured;
         let e = rotation(&pose.rpy) * Vector3::new(err[(2, 1)] - err[(1, 2)], err[(0, 2)] - err[(2, 0)], err[(1, 0)] - err[(0, 1)]) * 0.5;
-        let rate = self.est.rot * self.est.rate - w_cmd;
+        let rate = measured * self.est.rate - w_cmd;
         let m = -st.attitude_kp_nm_per_rad * e - st.attitude_kd_nm_s_per_rad * rate;
         if m.iter().all(|x| x.is_finite()) { Vector3::new(m.x, m.y, 0.0) } else { Vector3::zeros() }
     }
 
+    /// Foot-space commands: the chassis at `pose` (ground frame) moving with
+    /// the given rates (world linear, Euler-angle rates: small angles), the feet
+    /// on the footprint, the weight shared among them (and, with `balance`, the balance moment).
     #[allow(clippy::too_many_arguments)]
     fn foot_commands(&mut self, pose: &Pose, feet: &[FootWorld; LEGS], v: &Vector3<f64>, w: &Vector3<f64>, a: &Vector3<f64>, wd: &Vector3<f64>, balance: bool) -> Result<[Cmd; SERVOS], FaultCause> {
         let rot = rotation(&pose.rpy);

@@ -13,6 +13,9 @@ use crate::io::{CycleInput, Estimate};
 /// trusts the legs more (their FK is exact; their rate is noisy).
 const HEIGHT_FROM_LEGS_S: f64 = 0.02;
 const VELOCITY_FROM_LEGS_S: f64 = 0.05;
+/// Below this |det J| (m³) a leg is too near a singular pose for its torques
+/// to tell the force on its sole.
+const MIN_JACOBIAN_DET_M3: f64 = 2e-4;
 
 /// The estimator's state.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -117,8 +120,9 @@ impl Estimator {
             self.feet_vel[l] = j * self.qd[l];
             // τ = τ_ff − Jᵀ·F_extra (the servo's position loop supplies the difference)
             let d = Vector3::from_fn(|k, _| tau_ff[l * JOINTS_PER_LEG + k] - self.tau[l][k]);
+            // (a leg near a singular pose maps torques to no force it can tell: unknown)
             self.foot_force[l] = match j.transpose().try_inverse() {
-                Some(jt_inv) if d.iter().all(|x| x.is_finite()) => self.rot * (jt_inv * d),
+                Some(jt_inv) if j.determinant().abs() > MIN_JACOBIAN_DET_M3 && d.iter().all(|x| x.is_finite()) => self.rot * (jt_inv * d),
                 _ => Vector3::repeat(f64::NAN),
             };
         }

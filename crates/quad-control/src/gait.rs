@@ -37,11 +37,13 @@
 //! its footfall (a hole, a step down, an edge it slid off) it is unloaded and goes on down at
 //! `probe_speed_mps`, at most `probe_depth_m`, until it feels the ground (late).
 //! A settled footfall carrying its load also takes the horizontal position the
-//! settled feet measure it at (the servos' lag lands a foot a centimetre or two
-//! off its path; four feet planned where they are not strain the legs against
-//! each other). A foot always stands where it was found, so the body math carries the robot
-//! on the ground there is; a probing foot keeps the next pair (trot) or the
-//! next shift (crawl) waiting.
+//! settled feet measure it at, where any are (the crawl's three; a trot's pair
+//! lands as the other lifts, so it has none): the servos' lag lands a foot a
+//! centimetre or two off its path, and four feet planned where they are not
+//! strain the legs against each other. A foot always stands where it was found, so the body math carries the robot
+//! on the ground there is. A probing foot keeps the next pair (trot) or the
+//! next swing (crawl) waiting; in the shipped trot a pair lands as the other
+//! lifts, so a foot found over a hole probes while the other pair is in the air.
 //!
 //! A `stop` brings the velocity to zero at the configured deceleration and
 //! steps on until every foot is within `stop_tolerance_m` of its neutral
@@ -74,9 +76,7 @@ pub struct FootSense {
     /// The whole vertical force on it: the plan's share of the weight and the above, N.
     pub load_z_n: f64,
     /// The sole's height in the ground frame as the legs measure it from the
-    /// stance feet (NaN: unknown), m. Only the height: the horizontal position
-    /// is the plan's (a foot lands where it was sent; the yaw that would turn
-    /// the legs' vectors into the ground frame is the least known angle).
+    /// settled stance feet, or (none settled) from the chassis as sent (NaN: unknown), m.
     pub height_m: f64,
     /// The sole's vertical velocity, world frame (NaN: unknown), m/s.
     pub velocity_z_mps: f64,
@@ -145,6 +145,8 @@ pub struct Planner {
     /// Touchdowns sensed above / below the planned footfall by more than `touchdown_tolerance_m`.
     pub touchdowns_early: u64,
     pub touchdowns_late: u64,
+    /// Probes that reached `probe_depth_m` and found no ground (the foot stands there, carrying nothing).
+    pub ground_not_found: u64,
 }
 
 /// One cycle's plan.
@@ -246,6 +248,7 @@ impl Planner {
             lift_offs: 0,
             touchdowns_early: 0,
             touchdowns_late: 0,
+            ground_not_found: 0,
         }
     }
 
@@ -334,6 +337,11 @@ impl Planner {
         Vector3::new(p.x, p.y, n.z)
     }
 
+    /// Leg `l`'s foot is feeling its way down for the ground.
+    fn probing(&self, l: usize) -> bool {
+        self.swing[l].is_some_and(|s| s.probe.is_some())
+    }
+
     fn lift(&mut self, l: usize, duration: f64) {
         self.swing[l] = Some(Swing { from: self.feet[l], elapsed: 0.0, duration, last: self.feet[l], probe: None, probe_m: 0.0 });
         self.verify_s[l] = 0.0;
@@ -379,7 +387,11 @@ impl Planner {
         // swings advance; touchdowns are sensed (the module's doc)
         let p = self.p;
         for l in 0..LEGS {
-            let known = sense[l].height_m.is_finite();
+            // a height measured is believed within the probe's depth below the planned
+            // footfall and a step's height above it (a bad reading moves no foot further)
+            let planned_here = self.feet[l].z;
+            let sensed_z = sense[l].height_m.clamp(planned_here - p.probe_depth_m, planned_here + p.step_height_m);
+            let known = sensed_z.is_finite();
             let Some(mut s) = self.swing[l] else {
                 // a foot on its planned footfall, checked: pressed into something
                 // above it (the servos push beyond the plan) it stands where it is;
@@ -389,7 +401,7 @@ impl Planner {
                     let planned_z = self.feet[l].z;
                     let pressed = sense[l].force_z_n > p.touchdown_force_n;
                     // (the load takes the servos a few cycles to build: judged after LOAD_BUILD_S)
-                    let unsupported = p.touchdown_verify_s - self.verify_s[l] >= LOAD_BUILD_S && sense[l].load_z_n < p.touchdown_force_n;
+                    let unsupported = p.touchdown_verify_s - self.verify_s[l] >= LOAD_BUILD_S - 1e-9 && sense[l].load_z_n < p.touchdown_force_n;
                     // (a foot the servos' lag has not brought down yet is above its
                     // footfall for a moment: only one still above at the check's end is on something)
                     if self.verify_s[l] <= 1e-9 && sense[l].load_z_n >= p.touchdown_force_n && sense[l].xy.iter().all(|v| v.is_finite()) {
@@ -398,11 +410,11 @@ impl Planner {
                         self.feet[l].x = sense[l].xy.x;
                         self.feet[l].y = sense[l].xy.y;
                     }
-                    if known && pressed && self.verify_s[l] <= 1e-9 && sense[l].height_m > planned_z + p.touchdown_tolerance_m {
-                        self.land(l, Vector3::new(self.feet[l].x, self.feet[l].y, sense[l].height_m), planned_z);
-                    } else if unsupported && !(known && sense[l].height_m > planned_z - p.touchdown_tolerance_m) {
+                    if known && pressed && self.verify_s[l] <= 1e-9 && sensed_z > planned_z + p.touchdown_tolerance_m {
+                        self.land(l, Vector3::new(self.feet[l].x, self.feet[l].y, sensed_z), planned_z);
+                    } else if unsupported && !(known && sensed_z > planned_z - p.touchdown_tolerance_m) {
                         self.verify_s[l] = 0.0;
-                        let at = Vector3::new(self.feet[l].x, self.feet[l].y, if known { sense[l].height_m.min(planned_z) } else { planned_z });
+                        let at = Vector3::new(self.feet[l].x, self.feet[l].y, if known { sensed_z.min(planned_z) } else { planned_z });
                         self.swing[l] = Some(Swing { from: at, elapsed: 0.0, duration: 0.0, last: at, probe: Some(at), probe_m: 0.0 });
                     }
                 }
@@ -412,11 +424,15 @@ impl Planner {
             let felt = sense[l].force_z_n > p.touchdown_force_n;
             if let Some(start) = s.probe {
                 let depth = (start.z - (self.feet[l].z - p.probe_depth_m)).max(0.0);
-                if felt || s.probe_m >= depth {
-                    // found it (or nothing within reach: it stands at the deepest point)
-                    let at = if felt && known { Vector3::new(start.x, start.y, sense[l].height_m) } else { start - Vector3::new(0.0, 0.0, s.probe_m) };
+                if felt {
+                    let at = if known { Vector3::new(start.x, start.y, sensed_z) } else { start - Vector3::new(0.0, 0.0, s.probe_m) };
                     let planned_z = self.feet[l].z;
                     self.land(l, at, planned_z);
+                } else if s.probe_m >= depth {
+                    // nothing within reach: it stands at the deepest point, and no touchdown is counted
+                    self.ground_not_found += 1;
+                    self.feet[l] = start - Vector3::new(0.0, 0.0, s.probe_m);
+                    self.swing[l] = None;
                 } else {
                     s.probe_m = (s.probe_m + p.probe_speed_mps * dt).min(depth);
                     self.swing[l] = Some(s);
@@ -429,7 +445,7 @@ impl Planner {
             if felt && stopped && s.elapsed >= p.touchdown_sense_from * s.duration {
                 // landed early, where it was sent, at the height measured (or, unknown,
                 // sent); checked like any footfall: a foot on an edge may slide off it
-                self.land(l, Vector3::new(s.last.x, s.last.y, if known { sense[l].height_m } else { s.last.z }), planned.z);
+                self.land(l, Vector3::new(s.last.x, s.last.y, if known { sensed_z } else { s.last.z }), planned.z);
                 self.verify_s[l] = p.touchdown_verify_s;
             } else if s.elapsed >= s.duration - 1e-9 {
                 // (a tolerance: a swing of n periods ends on its n-th cycle despite rounding)
@@ -517,8 +533,9 @@ impl Planner {
             if passed(pair as f64 * 0.5) {
                 self.pending[pair as usize] = true;
             }
-            // never both pairs in the air: a turn waits for the other pair's touchdown
-            let other_up = (0..LEGS).any(|l| self.pair[l] != pair && self.swing[l].is_some());
+            // never both pairs in the air: a turn waits for the other pair's touchdown,
+            // and for any foot still probing for the ground (its own pair's too)
+            let other_up = (0..LEGS).any(|l| (self.pair[l] != pair && self.swing[l].is_some()) || self.probing(l));
             if self.pending[pair as usize] && !other_up {
                 self.pending[pair as usize] = false;
                 let pairs = self.pair;
@@ -583,12 +600,13 @@ impl Planner {
                 let e = elapsed + dt;
                 let (k, _) = quintic(e / self.p.crawl_shift_s);
                 self.shift = from + k * (to - from);
-                if e >= self.p.crawl_shift_s {
+                // (the swing waits for every other foot down: one may still be probing)
+                if e >= self.p.crawl_shift_s && (0..LEGS).all(|l| self.swing[l].is_none()) {
                     self.crawl = CrawlStep::Swing { leg };
                     self.last_crawl_leg = Some(leg);
                     self.lift(leg, self.p.crawl_swing_s);
                 } else {
-                    self.crawl = CrawlStep::Shift { leg, elapsed: e, from, to };
+                    self.crawl = CrawlStep::Shift { leg, elapsed: e.min(self.p.crawl_shift_s), from, to };
                 }
             }
         }
@@ -694,6 +712,45 @@ mod tests {
         assert!(probed && p.swing[0].is_none());
         assert!(p.feet[0].z <= -0.025, "stands on the hole's floor: {}", p.feet[0].z);
         assert_eq!((p.touchdowns_early, p.touchdowns_late), (0, 1));
+    }
+
+    #[test]
+    fn a_probe_that_finds_nothing_stops_at_its_depth_and_is_not_a_touchdown() {
+        let (mut p, dt) = (planner(), 0.0025);
+        let air = |_: f64| FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: 0.01, velocity_z_mps: -0.3, xy: Vector2::repeat(f64::NAN) };
+        swing_leg0(&mut p, dt, &air, 400);
+        let footfall = p.feet[0].z;
+        // nothing under it, ever: it carries nothing, its height unknown
+        let nothing = FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: f64::NAN, velocity_z_mps: -0.3, xy: Vector2::repeat(f64::NAN) };
+        let mut cycles = 0;
+        while (p.verify_s[0] > 0.0 || p.probing(0)) && cycles < 1000 {
+            let mut sense = [standing(0.0); LEGS];
+            sense[0] = nothing;
+            p.step(dt, [0.0; 3], Vector2::zeros(), &sense);
+            cycles += 1;
+        }
+        // (the check, then probe_depth at probe_speed)
+        let expect = ((p.p.touchdown_verify_s.min(LOAD_BUILD_S) + p.p.probe_depth_m / p.p.probe_speed_mps) / dt) as usize;
+        assert!(cycles <= expect + 5, "{cycles} cycles, expected about {expect}");
+        assert!(!p.probing(0) && (p.feet[0].z - (footfall - p.p.probe_depth_m)).abs() < 1e-9, "at {}", p.feet[0].z);
+        assert_eq!((p.touchdowns_early, p.touchdowns_late, p.ground_not_found), (0, 0, 1));
+    }
+
+    #[test]
+    fn a_pair_waits_for_a_probing_foot() {
+        let (mut p, dt) = (planner(), 0.0025);
+        // leg 1 (the other pair) probes; pair 0's turn comes
+        let at = p.feet[1];
+        p.swing[1] = Some(Swing { from: at, elapsed: 0.0, duration: 0.0, last: at, probe: Some(at), probe_m: 0.0 });
+        let mut sense = [standing(0.0); LEGS];
+        sense[1] = FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: f64::NAN, velocity_z_mps: -0.3, xy: Vector2::repeat(f64::NAN) };
+        p.step(dt, [0.0; 3], Vector2::zeros(), &sense);
+        assert!(p.swing[0].is_none() && p.pending[0], "pair 0 lifted while leg 1 was probing");
+        // leg 1 finds the ground: pair 0 lifts
+        sense[1] = FootSense { force_z_n: 40.0, load_z_n: 40.0, height_m: -0.01, velocity_z_mps: 0.0, xy: Vector2::repeat(f64::NAN) };
+        p.step(dt, [0.0; 3], Vector2::zeros(), &sense);
+        p.step(dt, [0.0; 3], Vector2::zeros(), &[standing(0.0); LEGS]);
+        assert!(p.swing[0].is_some(), "pair 0 lifts once every foot is down");
     }
 
     #[test]

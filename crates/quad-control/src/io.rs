@@ -448,6 +448,8 @@ pub struct CycleRecord {
     /// above (early: a step up) or below (late: a step down) the planned footfall.
     pub touchdowns_early: u64,
     pub touchdowns_late: u64,
+    /// Probes that went `walk.probe_depth_m` below the footfall and found no ground.
+    pub ground_not_found: u64,
     pub bus_errors: u64,
 }
 

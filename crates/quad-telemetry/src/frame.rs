@@ -190,6 +190,7 @@ pub struct RecordOut {
     /// Touchdowns sensed above / below the planned footfall (a step up, a step down).
     pub touchdowns_early: u64,
     pub touchdowns_late: u64,
+    pub ground_not_found: u64,
     pub bus_errors: u64,
     pub command_seq: u32,
     /// A fault's count (misses, cycles, streak).
@@ -214,7 +215,7 @@ pub struct RecordOut {
     pub name: [u8; 24],
     pub _pad: [u8; 6],
 }
-pod!(RecordOut, 8 * (1 + 3 + 2 + 12 + 12 + 12 + 1 + 3 + 3 + 12 + 12 + 12 + 1 + 3 + 3) + 8 * 7 + 8 + 10 + 4 + 12 + 24 + 6);
+pod!(RecordOut, 8 * (1 + 3 + 2 + 12 + 12 + 12 + 1 + 3 + 3 + 12 + 12 + 12 + 1 + 3 + 3) + 8 * 8 + 8 + 10 + 4 + 12 + 24 + 6);
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -644,6 +645,7 @@ impl RecordOut {
             lift_offs: r.lift_offs,
             touchdowns_early: r.touchdowns_early,
             touchdowns_late: r.touchdowns_late,
+            ground_not_found: r.ground_not_found,
             bus_errors: r.bus_errors,
             command_seq: r.command_seq,
             state: state_code(r.state),
@@ -814,6 +816,7 @@ impl CycleOut {
                 lift_offs,
                 touchdowns_early,
                 touchdowns_late,
+                ground_not_found,
                 bus_errors
             );
             None

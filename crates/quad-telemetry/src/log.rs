@@ -538,7 +538,7 @@ impl LogWriter {
             "foot_position_m": r.est_feet_m.map(|v| v.map(fin)),
             "foot_velocity_mps": r.est_feet_vel_mps.map(|v| v.map(fin)),
             "foot_force_sensed_n": r.est_foot_force_n.map(|v| v.map(fin)),
-            "touchdowns": { "early": r.touchdowns_early, "late": r.touchdowns_late },
+            "touchdowns": { "early": r.touchdowns_early, "late": r.touchdowns_late, "ground_not_found": r.ground_not_found },
             "contacts": r.contacts,
             "loop": { "period_ns": tm.period_ns, "wake_late_us": tm.wake_late_ns as f64 * 1e-3, "bus_us": tm.bus_ns as f64 * 1e-3, "compute_us": tm.compute_ns as f64 * 1e-3, "overruns": tm.overruns, "replies": tm.replies, "missing": tm.missing, "malformed": tm.malformed },
             "bus_errors": r.bus_errors,

@@ -379,7 +379,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             let e = scenario.entries[next_entry];
             let t1 = scenario.entries.get(next_entry + 1).map_or(duration, |n| n.t);
             if let Some(truth) = &last_truth {
-                segments.push(Segment::new(e.t, t1, e.to_json(), truth, &ground, last_rec.map_or(0, |r| r.lift_offs)));
+                segments.push(Segment::new(e.t, t1, e.to_json(), truth, &ground, last_rec.as_ref()));
             }
             match e.action {
                 Action::Operator(request) => {

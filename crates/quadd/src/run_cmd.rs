@@ -43,6 +43,8 @@ pub(crate) const IMU_NOISE: quad_sim::imu::ImuNoise =
 pub(crate) const BROWNOUT_V: f64 = 12.0;
 /// A diagnostic command's answer must come within this, ns.
 pub(crate) const DIAG_TIMEOUT_NS: u64 = 20_000_000;
+/// The simulator's gravity, m/s² (quad-sim's world).
+pub(crate) const SIM_GRAVITY_MPS2: f64 = 9.81;
 /// Tilt beyond which the robot has fallen, rad (60°).
 pub(crate) const FALLEN_TILT_RAD: f64 = std::f64::consts::FRAC_PI_3;
 
@@ -106,9 +108,9 @@ pub(crate) struct Segment {
     target_height: f64,
     lift_offs_start: u64,
     lift_offs_end: u64,
-    /// Touchdowns sensed early / late, at the segment's start and end (from the records).
-    touchdowns_start: Option<[u64; 2]>,
-    touchdowns_end: [u64; 2],
+    /// Touchdowns sensed early / late and probes that found no ground, at the segment's start and end (from the records).
+    touchdowns_start: [u64; 3],
+    touchdowns_end: [u64; 3],
     /// The actuators' positive work at the segment's start and end (truth), J; the robot's mass, kg.
     work_start_j: f64,
     work_end_j: f64,
@@ -120,7 +122,10 @@ pub(crate) struct Segment {
 }
 
 impl Segment {
-    pub(crate) fn new(t0: f64, t1: f64, entry: Value, s: &RobotState, ground: &Ground, lift_offs: u64) -> Self {
+    /// `last`: the record before the segment's start (none before the first).
+    pub(crate) fn new(t0: f64, t1: f64, entry: Value, s: &RobotState, ground: &Ground, last: Option<&CycleRecord>) -> Self {
+        let lift_offs = last.map_or(0, |r| r.lift_offs);
+        let td = last.map_or([0; 3], |r| [r.touchdowns_early, r.touchdowns_late, r.ground_not_found]);
         let p = truth_pose(s, ground);
         Segment {
             t0,
@@ -140,8 +145,8 @@ impl Segment {
             target_height: f64::NAN,
             lift_offs_start: lift_offs,
             lift_offs_end: lift_offs,
-            touchdowns_start: None,
-            touchdowns_end: [0; 2],
+            touchdowns_start: td,
+            touchdowns_end: td,
             work_start_j: s.actuator_work_j,
             work_end_j: s.actuator_work_j,
             mass_kg: s.mass_kg,
@@ -169,9 +174,7 @@ impl Segment {
         self.state_end = rec.state;
         self.target_height = rec.target_height_m;
         self.lift_offs_end = rec.lift_offs;
-        let td = [rec.touchdowns_early, rec.touchdowns_late];
-        self.touchdowns_start.get_or_insert(td);
-        self.touchdowns_end = td;
+        self.touchdowns_end = [rec.touchdowns_early, rec.touchdowns_late, rec.ground_not_found];
         self.work_end_j = s.actuator_work_j;
         // (NaN, no support polygon, is skipped: min ignores it)
         self.min_margin_k = self.min_margin_k.min(rec.margin_k);
@@ -185,12 +188,12 @@ impl Segment {
         }
     }
 
-    /// The actuators' positive work over the weight × the distance walked
+    /// The actuators' positive work over the weight (the simulator's gravity) × the distance walked
     /// (truth, horizontal); none below 0.1 m walked.
     pub(crate) fn cost_of_transport(&self) -> f64 {
         let (a, b) = (&self.truth_start, &self.truth_end);
         let d = (b[0] - a[0]).hypot(b[1] - a[1]);
-        if d < 0.1 { f64::NAN } else { (self.work_end_j - self.work_start_j) / (self.mass_kg * 9.81 * d) }
+        if d < 0.1 { f64::NAN } else { (self.work_end_j - self.work_start_j) / (self.mass_kg * SIM_GRAVITY_MPS2 * d) }
     }
 
     pub(crate) fn to_json(&self) -> Value {
@@ -209,8 +212,9 @@ impl Segment {
             "min_height_m": self.min_height,
             "min_knee_height_m": num(self.min_knee),
             "max_joint_rate_rad_s": self.max_joint_rate,
-            "touchdowns_early": self.touchdowns_end[0] - self.touchdowns_start.unwrap_or(self.touchdowns_end)[0],
-            "touchdowns_late": self.touchdowns_end[1] - self.touchdowns_start.unwrap_or(self.touchdowns_end)[1],
+            "touchdowns_early": self.touchdowns_end[0] - self.touchdowns_start[0],
+            "touchdowns_late": self.touchdowns_end[1] - self.touchdowns_start[1],
+            "ground_not_found": self.touchdowns_end[2] - self.touchdowns_start[2],
             "min_margin_k_m": num(self.min_margin_k),
             "min_static_margin_m": num(self.min_static_margin),
             "actuator_work_j": self.work_end_j - self.work_start_j,
@@ -415,7 +419,7 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
     let mut segments: Vec<Segment> = Vec::new();
     let first_t = scenario.entries.first().map_or(scenario.duration_s, |e| e.t);
     if first_t > 0.0 {
-        segments.push(Segment::new(0.0, first_t, json!({ "do": "none" }), &ls.sim.state(), &ground, 0));
+        segments.push(Segment::new(0.0, first_t, json!({ "do": "none" }), &ls.sim.state(), &ground, None));
     }
     let mut narrator = Narrator::new(opts.quiet);
     let mut fall = FallWatch::default();
@@ -435,7 +439,7 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         while next_entry < scenario.entries.len() && scenario.entries[next_entry].t <= t_s + 1e-12 {
             let e = scenario.entries[next_entry];
             let t1 = scenario.entries.get(next_entry + 1).map_or(scenario.duration_s, |n| n.t);
-            segments.push(Segment::new(e.t, t1, e.to_json(), &ls.sim.state(), &ground, last_rec.map_or(0, |r| r.lift_offs)));
+            segments.push(Segment::new(e.t, t1, e.to_json(), &ls.sim.state(), &ground, last_rec.as_ref()));
             match e.action {
                 Action::Operator(request) => {
                     inbox.send(request, false);

@@ -211,7 +211,7 @@ fn export(file: &Path, out: Option<&Path>) -> Result<String, String> {
     for l in 0..LEGS {
         head += &format!(",contact{l},foot{l}_x_m,foot{l}_y_m,foot{l}_z_m,foot{l}_fz_plan_n,foot{l}_fz_sensed_n");
     }
-    head += ",touchdowns_early,touchdowns_late,wake_late_us,bus_us,compute_us\n";
+    head += ",touchdowns_early,touchdowns_late,ground_not_found,wake_late_us,bus_us,compute_us\n";
     let mut io_err = None;
     let mut rows = 0u64;
     let report = quad_telemetry::log::read(file, |m| {
@@ -245,7 +245,7 @@ fn export(file: &Path, out: Option<&Path>) -> Result<String, String> {
             let f = r.est_feet_m[l];
             line += &format!(",{},{},{},{},{},{}", r.contacts[l], f[0], f[1], f[2], r.foot_force_n[l][2], r.est_foot_force_n[l][2]);
         }
-        line += &format!(",{},{}", r.touchdowns_early, r.touchdowns_late);
+        line += &format!(",{},{},{}", r.touchdowns_early, r.touchdowns_late, r.ground_not_found);
         line += &format!(",{},{},{}\n", f.timing.wake_late_ns as f64 * 1e-3, f.timing.bus_ns as f64 * 1e-3, f.timing.compute_ns as f64 * 1e-3);
         rows += 1;
         if let Err(e) = w.write_all(line.as_bytes()) {
