@@ -143,12 +143,24 @@ fn trot_and_crawl_on_friction_half_with_a_2_kg_payload_and_on_a_5_degree_slope()
     }
 }
 
+/// The paper's stability-driven stepping on the simulated robot: a lateral push
+/// brings K (Eq. 7, from the IMU's specific force) below the threshold, the weak
+/// edge's feet step out across it, and the robot stands; none without a push.
 #[test]
-fn standing_a_50_n_push_is_stood_off() {
-    let v = run("push", &format!("duration = 10.0\n{STAND}[[at]]\nt = 6.0\npush = {{ force = [0.0, 50.0, 0.0], seconds = 0.2 }}\n"));
-    let s = seg(&v, 6.0);
-    assert_eq!(s["state_end"], "standing");
-    assert!(f(&s["max_tilt_rad"]) < 0.1 && f(&s["min_height_m"]) > 0.23, "{s}");
+fn standing_a_push_is_stepped_off_up_to_100_n() {
+    let push = |name: &str, newtons: f64| run(name, &format!("duration = 10.0\n{STAND}[[at]]\nt = 6.0\npush = {{ force = [0.0, {newtons}, 0.0], seconds = 0.2 }}\n"));
+    for (name, newtons) in [("push50", 50.0), ("push100", 100.0), ("push-100", -100.0)] {
+        let v = push(name, newtons);
+        let (before, s) = (seg(&v, 0.5), seg(&v, 6.0));
+        assert_eq!(before["steps"], 0, "{name}: stepped before the push: {before}");
+        assert_eq!(s["state_end"], "standing", "{name}: {s}");
+        // the stepping response, in the summary (measured: 2, 3, 3 steps)
+        assert!(s["steps"].as_u64().unwrap() >= 1, "{name}: no step: {s}");
+        assert!(f(&s["max_tilt_rad"]) < 0.2 && f(&s["min_height_m"]) > 0.2, "{name}: {s}");
+    }
+    // a gentle push is stood off without a step
+    let v = push("push30", 30.0);
+    assert_eq!(seg(&v, 6.0)["steps"], 0);
 }
 
 #[test]

@@ -356,14 +356,16 @@ fn walking_from_standing_its_guards_and_a_stop_that_stands_again() {
 
 #[test]
 fn standing_a_low_rollover_coefficient_makes_the_weak_edges_feet_step_out_until_it_is_restored() {
+    const LEAN_MPS2: f64 = 6.0;
     let (mut c, mut p) = standing();
     let before = p.run(&mut c, 0.2);
     assert!(before.record.margin_k > 0.05 && before.record.lift_offs == 0, "standing level: K {}", before.record.margin_k);
-    // the chassis accelerating to +y at 8 m/s² (the IMU's specific force): the
+    // the chassis accelerating to +y (the IMU's specific force): the
     // gravito-inertial force leans to −y and the −y edge's K falls below the threshold
-    p.imu.accel_mps2 = [0.0, 8.0, 9.81];
+    let threshold = c.params().walk.step_threshold_k_m;
+    p.imu.accel_mps2 = [0.0, LEAN_MPS2, 9.81];
     let k_low = p.cycle(&mut c).record.margin_k;
-    assert!(k_low < 0.02, "K {k_low}");
+    assert!(k_low < threshold, "K {k_low}");
     let mut stepped = [false; 4];
     let mut out = p.cycle(&mut c);
     for _ in 0..600 {
@@ -379,7 +381,7 @@ fn standing_a_low_rollover_coefficient_makes_the_weak_edges_feet_step_out_until_
         assert!(out.record.estimate.feet_m[l][1] < before.record.estimate.feet_m[l][1] - 0.025, "leg {l} stepped out");
     }
     assert!(out.record.estimate.contacts.iter().all(|&c| c));
-    assert!(out.record.margin_k >= 0.02 && out.record.margin_k > k_low, "K {k_low} → {}", out.record.margin_k);
+    assert!(out.record.margin_k >= threshold && out.record.margin_k > k_low, "K {k_low} → {}", out.record.margin_k);
     // level again: no more steps, still standing
     p.imu.accel_mps2 = [0.0, 0.0, 9.81];
     let steps = out.record.lift_offs;
