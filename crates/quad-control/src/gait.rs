@@ -386,11 +386,11 @@ impl Planner {
 
         // swings advance; touchdowns are sensed (the module's doc)
         let p = self.p;
-        for l in 0..LEGS {
+        for (l, sn) in sense.iter().enumerate() {
             // a height measured is believed within the probe's depth below the planned
             // footfall and a step's height above it (a bad reading moves no foot further)
             let planned_here = self.feet[l].z;
-            let sensed_z = sense[l].height_m.clamp(planned_here - p.probe_depth_m, planned_here + p.step_height_m);
+            let sensed_z = sn.height_m.clamp(planned_here - p.probe_depth_m, planned_here + p.step_height_m);
             let known = sensed_z.is_finite();
             let Some(mut s) = self.swing[l] else {
                 // a foot on its planned footfall, checked: pressed into something
@@ -399,16 +399,16 @@ impl Planner {
                 if self.verify_s[l] > 0.0 {
                     self.verify_s[l] -= dt;
                     let planned_z = self.feet[l].z;
-                    let pressed = sense[l].force_z_n > p.touchdown_force_n;
+                    let pressed = sn.force_z_n > p.touchdown_force_n;
                     // (the load takes the servos a few cycles to build: judged after LOAD_BUILD_S)
-                    let unsupported = p.touchdown_verify_s - self.verify_s[l] >= LOAD_BUILD_S - 1e-9 && sense[l].load_z_n < p.touchdown_force_n;
+                    let unsupported = p.touchdown_verify_s - self.verify_s[l] >= LOAD_BUILD_S - 1e-9 && sn.load_z_n < p.touchdown_force_n;
                     // (a foot the servos' lag has not brought down yet is above its
                     // footfall for a moment: only one still above at the check's end is on something)
-                    if self.verify_s[l] <= 1e-9 && sense[l].load_z_n >= p.touchdown_force_n && sense[l].xy.iter().all(|v| v.is_finite()) {
+                    if self.verify_s[l] <= 1e-9 && sn.load_z_n >= p.touchdown_force_n && sn.xy.iter().all(|v| v.is_finite()) {
                         // settled and carrying: where it stands, as the settled feet measure it
                         // (the servos' lag lands a foot off its path by a centimetre or more)
-                        self.feet[l].x = sense[l].xy.x;
-                        self.feet[l].y = sense[l].xy.y;
+                        self.feet[l].x = sn.xy.x;
+                        self.feet[l].y = sn.xy.y;
                     }
                     if known && pressed && self.verify_s[l] <= 1e-9 && sensed_z > planned_z + p.touchdown_tolerance_m {
                         self.land(l, Vector3::new(self.feet[l].x, self.feet[l].y, sensed_z), planned_z);
@@ -421,7 +421,7 @@ impl Planner {
                 continue;
             };
             // (NaN compares false: an unknown force senses nothing)
-            let felt = sense[l].force_z_n > p.touchdown_force_n;
+            let felt = sn.force_z_n > p.touchdown_force_n;
             if let Some(start) = s.probe {
                 let depth = (start.z - (self.feet[l].z - p.probe_depth_m)).max(0.0);
                 if felt {
@@ -441,7 +441,7 @@ impl Planner {
             }
             s.elapsed += dt;
             let planned = self.touchdown(l, (s.duration - s.elapsed).max(0.0), measured);
-            let stopped = sense[l].velocity_z_mps > -LANDED_MAX_DESCENT_MPS;
+            let stopped = sn.velocity_z_mps > -LANDED_MAX_DESCENT_MPS;
             if felt && stopped && s.elapsed >= p.touchdown_sense_from * s.duration {
                 // landed early, where it was sent, at the height measured (or, unknown,
                 // sent); checked like any footfall: a foot on an edge may slide off it
