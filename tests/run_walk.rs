@@ -190,23 +190,18 @@ fn a_crawl_becomes_a_trot_without_stopping_and_a_push_while_trotting_is_walked_o
 #[test]
 fn a_step_onto_a_3_cm_block_and_into_a_3_cm_hole_are_sensed_and_walked_over() {
     let body = |world: &str| format!("duration = 18.0\n[world]\n{world}\n{STAND}{}{}", walk(5.0, "trot", [0.3, 0.0, 0.0]), stop(13.0));
-    // across the whole path, 0.6 m long: every foot steps up onto it and down off it
-    let v = run("block", &body("blocks = [{ center = [1.2, 0.0], size = [0.6, 1.0], height = 0.03 }]"));
-    let s = seg(&v, 5.0);
-    let (fwd, side) = travel(s);
-    assert!(fwd / 8.0 >= 0.2 && side.abs() <= 0.1 * fwd, "over the block: {fwd:.3} m forward, {side:.3} m sideways");
-    // four feet up onto it at least once each (the measured run: 21)
-    assert!(s["touchdowns_early"].as_u64().unwrap() >= 4, "{s}");
-    assert!(f(&s["max_tilt_rad"]) < 0.15, "{s}");
-    stands_at_the_end(&v);
-
-    // 0.25 m long and 0.12 m wide under the left feet (y = 0.21 m), 1 m ahead
-    let v = run("hole", &body("holes = [{ center = [1.0, 0.21], size = [0.25, 0.12], depth = 0.03 }]"));
-    let s = seg(&v, 5.0);
-    let (fwd, side) = travel(s);
-    assert!(fwd / 8.0 >= 0.2 && side.abs() <= 0.1 * fwd, "over the hole: {fwd:.3} m forward, {side:.3} m sideways");
-    // both left feet step into it (the measured run: 2)
-    assert!(s["touchdowns_late"].as_u64().unwrap() >= 2, "{s}");
-    assert!(f(&s["max_tilt_rad"]) < 0.15, "{s}");
-    stands_at_the_end(&v);
+    for (name, world, counter, at_least) in [
+        // across the whole path, 0.6 m long: every foot steps up onto it at least once (measured: 20)
+        ("block", "blocks = [{ center = [1.2, 0.0], size = [0.6, 1.0], height = 0.03 }]", "touchdowns_early", 4),
+        // 0.25 m long and 0.12 m wide under the left feet (y = 0.21 m), 1 m ahead: both step into it (measured: 3)
+        ("hole", "holes = [{ center = [1.0, 0.21], size = [0.25, 0.12], depth = 0.03 }]", "touchdowns_late", 2),
+    ] {
+        let v = run(name, &body(world));
+        let s = seg(&v, 5.0);
+        let (fwd, side) = travel(s);
+        assert!(fwd / 8.0 >= 0.2 && side.abs() <= 0.1 * fwd, "over the {name}: {fwd:.3} m forward, {side:.3} m sideways");
+        assert!(s[counter].as_u64().unwrap() >= at_least, "{name}: {s}");
+        assert!(f(&s["max_tilt_rad"]) < 0.15, "{name}: {s}");
+        stands_at_the_end(&v);
+    }
 }

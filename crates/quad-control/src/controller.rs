@@ -265,6 +265,14 @@ fn rotation(rpy: &[f64; 3]) -> nalgebra::Matrix3<f64> {
 }
 
 /// Moves `x` towards `goal` by at most `step`.
+/// The chassis' measured attitude in the plan's ground frame: the IMU's roll
+/// and pitch with the plan's `yaw` (the IMU's yaw is not the ground frame's:
+/// it drifts, and the frame turns with every stop).
+fn attitude_in_plan(est: &Estimator, yaw: f64) -> nalgebra::Matrix3<f64> {
+    let (roll, pitch, _) = est.rpy();
+    rotation(&[roll, pitch, yaw])
+}
+
 fn towards(x: f64, goal: f64, step: f64) -> f64 {
     x + (goal - x).clamp(-step, step)
 }
@@ -1086,8 +1094,7 @@ impl Controller {
         let (planned, stance) = (planner.feet(), planner.settled());
         let last_load = self.last_foot_force.map(|f| if f[2].is_finite() { f[2] } else { 0.0 });
         let chassis_z = self.walk_chassis_z_m;
-        let (roll, pitch, _) = self.est.rpy();
-        let levelled = *Rotation3::from_euler_angles(roll, pitch, self.posture.rpy[2] + planner.heading).matrix();
+        let levelled = attitude_in_plan(&self.est, self.posture.rpy[2] + planner.heading);
         let sense: [FootSense; LEGS] = std::array::from_fn(|l| {
             let (mut sum, mut sum_xy, mut k) = (0.0, nalgebra::Vector2::zeros(), 0.0);
             for o in (0..LEGS).filter(|&o| stance[o] && o != l) {
@@ -1153,11 +1160,7 @@ impl Controller {
         if !self.p.imu_available || self.est.specific_force.is_none() {
             return Vector3::zeros();
         }
-        // the measured attitude in the plan's frame: the IMU's roll and pitch, the
-        // commanded yaw (the IMU's yaw is not the ground frame's: it drifts, and the
-        // frame turns with every stop)
-        let (roll, pitch, _) = self.est.rpy();
-        let measured = *Rotation3::from_euler_angles(roll, pitch, pose.rpy[2]).matrix();
+        let measured = attitude_in_plan(&self.est, pose.rpy[2]);
         // the attitude error, world axes: the rotation from commanded to measured (small angles)
         let err = rotation(&pose.rpy).transpose() * measured;
         let e = rotation(&pose.rpy) * Vector3::new(err[(2, 1)] - err[(1, 2)], err[(0, 2)] - err[(2, 0)], err[(1, 0)] - err[(0, 1)]) * 0.5;
