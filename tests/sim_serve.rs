@@ -62,7 +62,8 @@ fn an_endless_line_is_bounded_and_answered_with_an_error() {
         got.extend_from_slice(&buf[..n]);
     }
     // and it still answers a proper line
-    pty.write_all(b"can send 8001 42\n").unwrap();
+    // (a newline first: the overlong line is discarded up to its end, which must come)
+    pty.write_all(b"\ncan send 8001 42\n").unwrap();
     while !String::from_utf8_lossy(&got).contains("OK") && t0.elapsed().as_secs() < 10 {
         let n = pty.read(&mut buf).unwrap();
         got.extend_from_slice(&buf[..n]);
