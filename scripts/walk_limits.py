@@ -91,7 +91,7 @@ def fmt(x, p=3):
 
 def walk_row(label, v, t0=5.0):
     s = seg(v, t0)
-    return f"| {label} | {walked(s):.3f} | {fmt(s['cost_of_transport'], 2)} | {fmt(s['min_margin_k_m'])} | {s['max_tilt_rad']:.3f} | {s['touchdowns_early']}/{s['touchdowns_late']} | {verdict(v)} |"
+    return f"| {label} | {walked(s):.3f} | {fmt(s['cost_of_transport'], 2)} | {fmt(s['min_margin_k_m'])} | {fmt(s['min_static_margin_m'])} | {s['max_tilt_rad']:.3f} | {s['touchdowns_early']}/{s['touchdowns_late']} | {verdict(v)} |"
 
 
 def main():
@@ -101,7 +101,7 @@ def main():
     a = ap.parse_args()
     only = set(filter(None, a.only.split(",")))
     want = lambda k: not only or k in only
-    head = "| run | speed (m/s, truth) | cost of transport | min K (m) | max tilt (rad) | touchdowns early/late | result |\n|---|---|---|---|---|---|---|"
+    head = "| run | speed (m/s, truth) | cost of transport | min K (m) | min static margin (m) | max tilt (rad) | touchdowns early/late | result |\n|---|---|---|---|---|---|---|---|"
 
     if want("trot-speed"):
         print("Trot, forward, 20 s on flat ground (teleop.max_velocity raised to 1 m/s for the sweep):\n\n" + head)
@@ -112,7 +112,7 @@ def main():
         print()
     if want("crawl-speed"):
         print("Crawl, forward, 30 s on flat ground:\n\n" + head)
-        for v in (0.05, 0.08, 0.1, 0.106):
+        for v in (0.05, 0.08, 0.1, 0.12, 0.137):
             print(walk_row(f"crawl {v} m/s", run(a.quadd, scenario("crawl", (v, 0, 0), 30.0))))
         print()
     if want("terrain"):

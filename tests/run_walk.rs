@@ -99,9 +99,11 @@ fn a_crawl_at_a_tenth_of_a_metre_per_second_for_thirty_seconds() {
     let (fwd, side) = travel(s);
     assert!((0.08..=0.15).contains(&(fwd / 30.0)), "mean forward speed {:.3} m/s", fwd / 30.0);
     assert!(side.abs() <= 0.1 * fwd, "sideways {side:.3} m over {fwd:.3} m");
-    // one leg at a time: a lift-off per shift and swing (0.65 s)
+    // one leg at a time: a lift-off per shift and swing (0.5 s)
     let steps = s["steps"].as_u64().unwrap();
-    assert!((40..=48).contains(&steps), "{steps} lift-offs");
+    assert!((56..=64).contains(&steps), "{steps} lift-offs");
+    // static: the centre of mass never leaves the three feet's triangle (measured: 0.017 m)
+    assert!(f(&s["min_static_margin_m"]) > 0.005, "{s}");
     stands_at_the_end(&v);
 }
 
@@ -122,8 +124,8 @@ fn turning_in_place_and_walking_sideways() {
     stands_at_the_end(&v);
 }
 
-/// The harder worlds. `slope_deg` > 0 is downhill walking +x: the trot
-/// walks 5° down and up; the crawl walks 5° up (downhill it falls: BENCHMARKS.md).
+/// The harder worlds. `slope_deg` > 0 is downhill walking +x: both
+/// gaits walk 5° down and up. The crawl stays static in all of them (and in its stop).
 #[test]
 fn trot_and_crawl_on_friction_half_with_a_2_kg_payload_and_on_a_5_degree_slope() {
     for (name, world, gait, v) in [
@@ -133,12 +135,19 @@ fn trot_and_crawl_on_friction_half_with_a_2_kg_payload_and_on_a_5_degree_slope()
         ("trot-uphill", "slope_deg = -5.0", "trot", 0.3),
         ("crawl-friction", "friction = 0.5", "crawl", 0.1),
         ("crawl-payload", "payload_kg = 2.0", "crawl", 0.1),
+        ("crawl-downhill", "slope_deg = 5.0", "crawl", 0.1),
         ("crawl-uphill", "slope_deg = -5.0", "crawl", 0.1),
     ] {
         let r = run(name, &format!("duration = 25.0\n[world]\n{world}\n{STAND}{}{}", walk(5.0, gait, [v, 0.0, 0.0]), stop(20.0)));
         let (fwd, side) = travel(seg(&r, 5.0));
         assert!(fwd / 15.0 >= 0.65 * v, "{name}: {:.3} m/s", fwd / 15.0);
         assert!(side.abs() <= 0.1 * fwd, "{name}: sideways {side:.3} m over {fwd:.3} m");
+        if gait == "crawl" {
+            // (measured: at least 0.015 m walking, 0.018 m in the stop)
+            for t0 in [5.0, 20.0] {
+                assert!(f(&seg(&r, t0)["min_static_margin_m"]) > 0.005, "{name}: {}", seg(&r, t0));
+            }
+        }
         stands_at_the_end(&r);
     }
 }

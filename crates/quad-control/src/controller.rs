@@ -58,6 +58,11 @@ const FAULT_CODES: std::ops::RangeInclusive<i8> = 32..=48;
 const ACTIVE_AFTER_CYCLES: u32 = 3;
 /// Walking, the body rises and falls with the ground the feet found with this time constant, s.
 const TERRAIN_FOLLOW_S: f64 = 0.3;
+/// Walking, the plan's heading is steered back to the heading the IMU measured
+/// when the walk began (feet that slip turn the whole plan with them): at this
+/// rate per radian of error, 1/s, at most `HEADING_HOLD_MAX_RAD_S`.
+const HEADING_HOLD_PER_S: f64 = 0.5;
+const HEADING_HOLD_MAX_RAD_S: f64 = 0.1;
 
 /// What one servo is told, before the limit stage.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -231,6 +236,8 @@ pub struct Controller {
     terrain_z_m: f64,
     /// Walking: the chassis origin's height as last commanded (ground frame), m.
     walk_chassis_z_m: f64,
+    /// Walking: the IMU's yaw less the plan's heading when the walk began, rad (NaN: no IMU).
+    walk_yaw_offset_rad: f64,
     // counters
     limit_code: [i8; SERVOS],
     limit_code_cycles: u64,
@@ -326,6 +333,7 @@ impl Controller {
             ground_not_found: 0,
             terrain_z_m: 0.0,
             walk_chassis_z_m: f64::NAN,
+            walk_yaw_offset_rad: f64::NAN,
             limit_code: [0; SERVOS],
             limit_code_cycles: 0,
             bus_errors: 0,
@@ -673,6 +681,7 @@ impl Controller {
                         self.gait = Some(g);
                         self.terrain_z_m = 0.0;
                         self.walk_chassis_z_m = self.commanded_pose().xyz[2];
+                        self.walk_yaw_offset_rad = if self.p.imu_available && self.est.specific_force.is_some() { self.est.rpy().2 - self.posture.rpy[2] } else { f64::NAN };
                         self.state = State::Walking;
                         self.phase = Phase::Walk;
                     }
@@ -1111,6 +1120,10 @@ impl Controller {
             FootSense { force_z_n: self.est.foot_force[l].z, load_z_n, height_m, velocity_z_mps: velocity.z, xy }
         });
         let counts = (planner.lift_offs, planner.touchdowns_early, planner.touchdowns_late, planner.ground_not_found);
+        // the heading held against slipping feet: the IMU's yaw against the plan's
+        let heading_err =
+            (self.est.rpy().2 - self.walk_yaw_offset_rad - self.posture.rpy[2] - planner.heading_commanded + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        planner.steer_rad_s = if heading_err.is_finite() { (-HEADING_HOLD_PER_S * heading_err).clamp(-HEADING_HOLD_MAX_RAD_S, HEADING_HOLD_MAX_RAD_S) } else { 0.0 };
         let out = planner.step(dt, measured, self.com.xy(), &sense);
         self.lift_offs += planner.lift_offs - counts.0;
         self.touchdowns_early += planner.touchdowns_early - counts.1;
@@ -1128,7 +1141,8 @@ impl Controller {
         let v = Vector3::new(out.velocity_world[0], out.velocity_world[1], (self.posture.xyz[2] - before.xyz[2] + self.terrain_z_m - terrain_before) / dt);
         let w = Vector3::new((self.posture.rpy[0] - before.rpy[0]) / dt, (self.posture.rpy[1] - before.rpy[1]) / dt, (self.posture.rpy[2] - before.rpy[2]) / dt + out.velocity_world[2]);
         self.contacts = out.feet.map(|f| f.in_contact);
-        let cmds = self.foot_commands(&pose, &out.feet, &v, &w, &Vector3::zeros(), &Vector3::zeros(), true)?;
+        let a = Vector3::new(out.accel_world[0], out.accel_world[1], 0.0);
+        let cmds = self.foot_commands(&pose, &out.feet, &v, &w, &a, &Vector3::zeros(), true)?;
         if out.done {
             // standing again: the ground frame moves under the chassis, turned by the heading walked
             let (c, s) = (out.heading.cos(), out.heading.sin());
@@ -1179,8 +1193,9 @@ impl Controller {
         let g = self.p.gravity_mps2;
         let weight = Vector3::new(0.0, 0.0, self.body.model.total_mass * g);
         let chassis = ChassisState { pose: Se3::new(rot, Vector3::from(pose.xyz)), twist: stack(w, &(rt * v)), twist_rate: stack(wd, &(rt * a)) };
-        // the weight acts at the centre of mass (last cycle's), not at the chassis origin
-        let f = rt * weight;
+        // the weight acts at the centre of mass (last cycle's), not at the chassis origin;
+        // so does the force that accelerates the body (a crawl's shift: tens of newtons)
+        let f = rt * (weight + self.body.model.total_mass * a);
         let mut moment = self.com.cross(&f);
         if balance {
             moment += rt * self.balance_moment(pose, w);

@@ -16,13 +16,22 @@
 //! cycle of the swing, so a changing command bends the swing smoothly.
 //!
 //! **Trot**: diagonal pairs alternate, each swinging `trot_swing_s` out of a
-//! cycle of `trot_swing_s + trot_stance_s`. **Crawl**: one leg at a time; before
-//! each swing the chassis shifts (over `crawl_shift_s`) so that the centre of
-//! mass lies inside the other three feet's triangle, `crawl_margin_m` from its
-//! nearest edge. Which leg steps next is chosen by the stability margins: of the
-//! legs but the last one, the one whose lifting leaves the centre of mass
-//! with the largest margin in the remaining triangle, plus how far that foot lags
-//! behind its touchdown point (a lagging foot needs the step most).
+//! cycle of `trot_swing_s + trot_stance_s`. **Crawl** (static): one leg at a
+//! time; before each swing the chassis shifts (a quintic over `crawl_shift_s`,
+//! its acceleration in the body's feed-forward) so that the centre of mass stays
+//! `crawl_margin_m` inside the other three feet's triangle for the whole swing:
+//! the body walks on through it, so the path from lift-off to touchdown is kept
+//! inside (both its ends are; the triangle is convex). Which leg steps next is
+//! chosen by the stability margins: of the legs but the last one, the one whose
+//! lifting leaves that path the largest margin in the remaining triangle, plus
+//! how far that foot lags behind its touchdown point (a lagging foot needs the
+//! step most); on flat ground this picks the lateral sequence (LH, LF, RH, RF).
+//! While a foot probes for the ground the crawl's body waits (the path assumed
+//! it down on time). A crawl stops by crawling: the feet step home one by one.
+//!
+//! **Footfall heights** lie on the plane the four footholds span, when they do
+//! (a slope is planned on, not probed for at every step); otherwise at the
+//! height the robot stood up on.
 //!
 //! **Touchdown** is sensed, not assumed. The servos' position loops feel what
 //! the plan did not expect ([`FootSense`]: the force on the sole beyond the
@@ -99,6 +108,15 @@ const LANDED_MAX_DESCENT_MPS: f64 = 0.1;
 /// the servos take a few cycles to build it.
 const LOAD_BUILD_S: f64 = 0.03;
 
+/// The steepest ground the footholds' plane is believed to have (tan 20°).
+const MAX_GROUND_SLOPE: f64 = 0.364;
+
+/// Footholds off their least-squares plane by more than this (rms), m, span no slope.
+const GROUND_PLANE_FIT_M: f64 = 0.005;
+
+/// The crawl's body pauses (and resumes) over this long, s, while a foot probes for the ground.
+const CRAWL_HOLD_S: f64 = 0.1;
+
 /// The crawl's schedule: shifting the body before `leg` swings, or swinging it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum CrawlStep {
@@ -128,6 +146,16 @@ pub struct Planner {
     /// The rate-limited velocity (vx, vy in the chassis frame, yaw rate), and its target.
     pub velocity: [f64; 3],
     target: [f64; 3],
+    /// How much of the velocity the body moves at: 1, or less while the crawl waits for a probing foot.
+    pace: f64,
+    /// The crawl's body shift's acceleration this cycle, ground frame, m/s².
+    shift_accel: Vector2<f64>,
+    /// The body's velocity last cycle (world axes, the shift's excluded), m/s.
+    last_vw: Vector2<f64>,
+    /// A turn added to the commanded yaw rate (the owner's heading hold), rad/s.
+    pub steer_rad_s: f64,
+    /// The heading the commanded yaw rate alone has walked (`heading` less the steering), rad.
+    pub heading_commanded: f64,
     stopping: bool,
     feet: [Vector3<f64>; LEGS],
     /// Each foot's neutral point: relative to the chassis origin, in the heading frame.
@@ -157,6 +185,9 @@ pub struct GaitOut {
     pub heading: f64,
     /// World-axis velocity of the chassis origin (x, y) and the yaw rate.
     pub velocity_world: [f64; 3],
+    /// World-axis acceleration of the chassis origin (x, y): the velocity's ramp
+    /// and the crawl's shift (the stance feet must push the body through it), m/s².
+    pub accel_world: [f64; 2],
     pub feet: [FootWorld; LEGS],
     /// A stop asked for is complete: every foot down at its neutral point.
     pub done: bool,
@@ -237,6 +268,11 @@ impl Planner {
             shift: Vector2::zeros(),
             velocity: [0.0; 3],
             target: [0.0; 3],
+            pace: 1.0,
+            steer_rad_s: 0.0,
+            shift_accel: Vector2::zeros(),
+            last_vw: Vector2::zeros(),
+            heading_commanded: heading,
             stopping: false,
             feet,
             neutral,
@@ -269,13 +305,12 @@ impl Planner {
         }
     }
 
-    /// Slow to a stop and bring the feet under the body. A crawl stops by
-    /// trotting in place: its long strides leave the feet far from home, and a
-    /// trot's diagonal steps bring them back in a cycle.
+    /// Slow to a stop and bring the feet under the body (in the gait walked:
+    /// a crawl's stop stays static).
     pub fn stop(&mut self) {
         self.target = [0.0; 3];
         self.stopping = true;
-        self.next_gait = (self.gait == Gait::Crawl).then_some(Gait::Trot);
+        self.next_gait = None;
     }
 
     /// The fastest a gait can walk: a foot may land at most `max_step_m` from its
@@ -334,7 +369,30 @@ impl Planner {
             d *= self.p.max_step_m / d.norm();
         }
         let p = hip_td + d;
-        Vector3::new(p.x, p.y, n.z)
+        Vector3::new(p.x, p.y, self.ground_at(p).unwrap_or(n.z))
+    }
+
+    /// The ground's height at `p` on the plane the four footholds span (least
+    /// squares; each foot where it last stood): a slope walked down is planned
+    /// on, not found by probing at every footfall. None where the footholds
+    /// are not on one plane (within `GROUND_PLANE_FIT_M`: a foot in a hole or
+    /// on a block is no slope); footholds in a line give their mean height; no
+    /// slope steeper than `MAX_GROUND_SLOPE` is believed.
+    fn ground_at(&self, p: Vector2<f64>) -> Option<f64> {
+        let mean = self.feet.iter().sum::<Vector3<f64>>() / LEGS as f64;
+        let (mut a, mut b) = (nalgebra::Matrix2::zeros(), Vector2::zeros());
+        for f in &self.feet {
+            let d = f - mean;
+            a += d.xy() * d.xy().transpose();
+            b += d.xy() * d.z;
+        }
+        let mut grad = a.try_inverse().filter(|_| a.determinant() > 1e-6).map_or(Vector2::zeros(), |i| i * b);
+        if grad.norm() > MAX_GROUND_SLOPE {
+            grad *= MAX_GROUND_SLOPE / grad.norm();
+        }
+        let off = |f: &Vector3<f64>| f.z - mean.z - grad.dot(&(f.xy() - mean.xy()));
+        let rms = (self.feet.iter().map(|f| off(f).powi(2)).sum::<f64>() / LEGS as f64).sqrt();
+        (rms <= GROUND_PLANE_FIT_M).then(|| mean.z + grad.dot(&(p - mean.xy())))
     }
 
     /// Leg `l`'s foot is feeling its way down for the ground.
@@ -379,10 +437,19 @@ impl Planner {
         self.velocity = [towards(self.velocity[0], self.target[0], a), towards(self.velocity[1], self.target[1], a), towards(self.velocity[2], self.target[2], aw)];
         let v = self.velocity;
         let r = rot2(self.heading);
-        let vw = r * Vector2::new(v[0], v[1]);
+        // the crawl's body waits for a foot still feeling for the ground: the
+        // centre of mass's path was planned for a swing down on time
+        let hold = self.gait == Gait::Crawl && (0..LEGS).any(|l| self.probing(l));
+        self.pace = towards(self.pace, if hold { 0.0 } else { 1.0 }, dt / CRAWL_HOLD_S);
+        let vw = r * Vector2::new(v[0], v[1]) * self.pace;
+        self.heading_commanded += v[2] * self.pace * dt;
+        let yaw_rate = v[2] * self.pace + if self.steer_rad_s.is_finite() { self.steer_rad_s } else { 0.0 };
         let shift_before = self.shift;
+        self.shift_accel = Vector2::zeros();
+        let ramp = if dt > 0.0 { (vw - self.last_vw) / dt } else { Vector2::zeros() };
+        self.last_vw = vw;
         self.xy += vw * dt;
-        self.heading += v[2] * dt;
+        self.heading += yaw_rate * dt;
 
         // swings advance; touchdowns are sensed (the module's doc)
         let p = self.p;
@@ -515,7 +582,8 @@ impl Planner {
         // the chassis moves with the crawl's shift too
         let vs = if dt > 0.0 { (self.shift - shift_before) / dt } else { Vector2::zeros() };
         let ground_z_m = (0..LEGS).map(|l| self.feet[l].z - self.neutral[l].z).sum::<f64>() / LEGS as f64;
-        GaitOut { xy: self.xy + self.shift, heading: self.heading, velocity_world: [vw.x + vs.x, vw.y + vs.y, v[2]], feet, done, ground_z_m }
+        let accel = ramp + self.shift_accel;
+        GaitOut { xy: self.xy + self.shift, heading: self.heading, velocity_world: [vw.x + vs.x, vw.y + vs.y, yaw_rate], accel_world: [accel.x, accel.y], feet, done, ground_z_m }
     }
 
     fn trot(&mut self, dt: f64) {
@@ -557,9 +625,15 @@ impl Planner {
                 }
                 // the swing is over (or none began): choose the next leg and shift for it
                 let r = rot2(self.heading);
-                let com_w = self.xy + self.shift + r * com;
-                let mut best: Option<(f64, usize, Vector2<f64>)> = None;
                 let v = self.velocity;
+                // the chassis walks on through the shift and the swing: the centre of
+                // mass's path over the swing runs from `lift` to `land` (shift excluded)
+                let vw = r * Vector2::new(v[0], v[1]);
+                let lift = self.xy + vw * self.p.crawl_shift_s + r * com;
+                let land = lift + vw * self.p.crawl_swing_s;
+                // (the triangle is convex: a path whose ends are inside it by a margin is, all of it)
+                let path_margin = |shift: Vector2<f64>, tri| triangle_margin(lift + shift, tri).min(triangle_margin(land + shift, tri));
+                let mut best: Option<(f64, usize, Vector2<f64>)> = None;
                 let lag = |l: usize| (self.touchdown(l, self.p.crawl_swing_s + self.p.crawl_shift_s, v).xy() - self.feet[l].xy()).norm();
                 // a foot already where it would land needs no step
                 // (no allocation: the cycle allocates nothing)
@@ -578,15 +652,16 @@ impl Planner {
                     for (k, o) in (0..LEGS).filter(|&o| o != l).enumerate() {
                         tri[k] = self.feet[o].xy();
                     }
-                    let margin = triangle_margin(com_w, tri);
-                    let score = margin + lag(l);
-                    // the shift that puts the centre of mass `crawl_margin_m` inside the triangle
+                    let score = path_margin(self.shift, tri) + lag(l);
+                    // the shift that keeps the centre of mass `crawl_margin_m` inside the
+                    // triangle for the whole swing: the path's middle moved towards the centroid
                     let centroid = (tri[0] + tri[1] + tri[2]) / 3.0;
+                    let middle = 0.5 * (lift + land) + self.shift;
                     let mut to = self.shift;
                     let mut k = 0.0;
-                    while triangle_margin(self.xy + to + r * com, tri) < self.p.crawl_margin_m && k < 1.0 {
+                    while path_margin(to, tri) < self.p.crawl_margin_m && k < 1.0 {
                         k += 0.05;
-                        to = self.shift + k * (centroid - com_w);
+                        to = self.shift + k * (centroid - middle);
                     }
                     if best.is_none_or(|b| score > b.0) {
                         best = Some((score, l, to));
@@ -600,6 +675,8 @@ impl Planner {
                 let e = elapsed + dt;
                 let (k, _) = quintic(e / self.p.crawl_shift_s);
                 self.shift = from + k * (to - from);
+                let t = (e / self.p.crawl_shift_s).min(1.0);
+                self.shift_accel = if t < 1.0 { (60.0 * t - 180.0 * t * t + 120.0 * t * t * t) / (self.p.crawl_shift_s * self.p.crawl_shift_s) * (to - from) } else { Vector2::zeros() };
                 // (the swing waits for every other foot down: one may still be probing)
                 if e >= self.p.crawl_shift_s && (0..LEGS).all(|l| self.swing[l].is_none()) {
                     self.crawl = CrawlStep::Swing { leg };
