@@ -102,7 +102,7 @@ fn a_crawl_at_a_tenth_of_a_metre_per_second_for_thirty_seconds() {
     // one leg at a time: a lift-off per shift and swing (0.5 s)
     let steps = s["steps"].as_u64().unwrap();
     assert!((56..=64).contains(&steps), "{steps} lift-offs");
-    // static: the centre of mass never leaves the three feet's triangle (measured: 0.017 m)
+    // static: the controller's centre of mass stays inside its planned support (measured: 0.017 m)
     assert!(f(&s["min_static_margin_m"]) > 0.005, "{s}");
     stands_at_the_end(&v);
 }

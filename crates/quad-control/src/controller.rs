@@ -236,7 +236,7 @@ pub struct Controller {
     terrain_z_m: f64,
     /// Walking: the chassis origin's height as last commanded (ground frame), m.
     walk_chassis_z_m: f64,
-    /// Walking: the IMU's yaw less the plan's heading when the walk began, rad (NaN: no IMU).
+    /// Walking: the IMU's yaw less the plan's heading at the walk's first IMU sample, rad (NaN: none yet).
     walk_yaw_offset_rad: f64,
     // counters
     limit_code: [i8; SERVOS],
@@ -681,7 +681,8 @@ impl Controller {
                         self.gait = Some(g);
                         self.terrain_z_m = 0.0;
                         self.walk_chassis_z_m = self.commanded_pose().xyz[2];
-                        self.walk_yaw_offset_rad = if self.p.imu_available && self.est.specific_force.is_some() { self.est.rpy().2 - self.posture.rpy[2] } else { f64::NAN };
+                        // (set by the walk's first IMU sample)
+                        self.walk_yaw_offset_rad = f64::NAN;
                         self.state = State::Walking;
                         self.phase = Phase::Walk;
                     }
@@ -1120,10 +1121,19 @@ impl Controller {
             FootSense { force_z_n: self.est.foot_force[l].z, load_z_n, height_m, velocity_z_mps: velocity.z, xy }
         });
         let counts = (planner.lift_offs, planner.touchdowns_early, planner.touchdowns_late, planner.ground_not_found);
-        // the heading held against slipping feet: the IMU's yaw against the plan's
-        let heading_err =
-            (self.est.rpy().2 - self.walk_yaw_offset_rad - self.posture.rpy[2] - planner.heading_commanded + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-        planner.steer_rad_s = if heading_err.is_finite() { (-HEADING_HOLD_PER_S * heading_err).clamp(-HEADING_HOLD_MAX_RAD_S, HEADING_HOLD_MAX_RAD_S) } else { 0.0 };
+        // the heading held against slipping feet: the IMU's yaw against the plan's,
+        // from this cycle's sample only (none: no steering; the first one sets the offset)
+        planner.steer_rad_s = 0.0;
+        if self.p.imu_available && self.est.specific_force.is_some() {
+            let yaw = self.est.rpy().2 - self.posture.rpy[2] - planner.heading_commanded;
+            if !self.walk_yaw_offset_rad.is_finite() {
+                self.walk_yaw_offset_rad = yaw;
+            }
+            let err = (yaw - self.walk_yaw_offset_rad + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+            if err.is_finite() {
+                planner.steer_rad_s = (-HEADING_HOLD_PER_S * err).clamp(-HEADING_HOLD_MAX_RAD_S, HEADING_HOLD_MAX_RAD_S);
+            }
+        }
         let out = planner.step(dt, measured, self.com.xy(), &sense);
         self.lift_offs += planner.lift_offs - counts.0;
         self.touchdowns_early += planner.touchdowns_early - counts.1;

@@ -240,6 +240,23 @@ fn triangle_margin(p: Vector2<f64>, t: [Vector2<f64>; 3]) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// The least-squares plane z = mean.z + grad·(xy − mean.xy) through `feet`
+/// (less `skip`): its mean point, gradient and rms residual; None for points in a line.
+fn plane_fit(feet: &[Vector3<f64>; LEGS], skip: Option<usize>) -> Option<(Vector3<f64>, Vector2<f64>, f64)> {
+    let used = || (0..LEGS).filter(move |&l| Some(l) != skip).map(|l| feet[l]);
+    let n = used().count() as f64;
+    let mean = used().sum::<Vector3<f64>>() / n;
+    let (mut a, mut b) = (nalgebra::Matrix2::zeros(), Vector2::zeros());
+    for f in used() {
+        let d = f - mean;
+        a += d.xy() * d.xy().transpose();
+        b += d.xy() * d.z;
+    }
+    let grad = a.try_inverse().filter(|_| a.determinant() > 1e-6).map(|i| i * b)?;
+    let rms = (used().map(|f| (f.z - mean.z - grad.dot(&(f.xy() - mean.xy()))).powi(2)).sum::<f64>() / n).sqrt();
+    Some((mean, grad, rms))
+}
+
 impl Planner {
     /// Starts from standing: the feet where they are (ground frame), the chassis
     /// at `xy` with `heading`; neutral points are where the feet stand now.
@@ -369,30 +386,28 @@ impl Planner {
             d *= self.p.max_step_m / d.norm();
         }
         let p = hip_td + d;
-        Vector3::new(p.x, p.y, self.ground_at(p).unwrap_or(n.z))
+        Vector3::new(p.x, p.y, self.ground_at(p))
     }
 
     /// The ground's height at `p` on the plane the four footholds span (least
     /// squares; each foot where it last stood): a slope walked down is planned
-    /// on, not found by probing at every footfall. None where the footholds
-    /// are not on one plane (within `GROUND_PLANE_FIT_M`: a foot in a hole or
-    /// on a block is no slope); footholds in a line give their mean height; no
-    /// slope steeper than `MAX_GROUND_SLOPE` is believed.
-    fn ground_at(&self, p: Vector2<f64>) -> Option<f64> {
-        let mean = self.feet.iter().sum::<Vector3<f64>>() / LEGS as f64;
-        let (mut a, mut b) = (nalgebra::Matrix2::zeros(), Vector2::zeros());
-        for f in &self.feet {
-            let d = f - mean;
-            a += d.xy() * d.xy().transpose();
-            b += d.xy() * d.z;
-        }
-        let mut grad = a.try_inverse().filter(|_| a.determinant() > 1e-6).map_or(Vector2::zeros(), |i| i * b);
-        if grad.norm() > MAX_GROUND_SLOPE {
-            grad *= MAX_GROUND_SLOPE / grad.norm();
-        }
-        let off = |f: &Vector3<f64>| f.z - mean.z - grad.dot(&(f.xy() - mean.xy()));
-        let rms = (self.feet.iter().map(|f| off(f).powi(2)).sum::<f64>() / LEGS as f64).sqrt();
-        (rms <= GROUND_PLANE_FIT_M).then(|| mean.z + grad.dot(&(p - mean.xy())))
+    /// on, not found by probing at every footfall. Footholds off one plane by
+    /// more than `GROUND_PLANE_FIT_M` rms (a foot in a hole or on a stone) give
+    /// the least steep plane through three of them (the outlier's is tilted;
+    /// on a slope, an outlier that makes it less steep is taken for it: the
+    /// footfall is then sensed early or late); footholds in a line, their mean
+    /// height. No slope steeper than `MAX_GROUND_SLOPE` is believed.
+    fn ground_at(&self, p: Vector2<f64>) -> f64 {
+        let (mean, grad) = match plane_fit(&self.feet, None) {
+            Some((mean, grad, rms)) if rms <= GROUND_PLANE_FIT_M => (mean, grad),
+            // (which foot is off cannot be told from four points' residuals: in a
+            // rectangle they are all alike; a foot off the ground's plane tilts
+            // every plane through it, so the least steep of the four is taken)
+            Some((mean, _, _)) => (0..LEGS).filter_map(|skip| plane_fit(&self.feet, Some(skip))).min_by(|a, b| a.1.norm().total_cmp(&b.1.norm())).map_or((mean, Vector2::zeros()), |(m, g, _)| (m, g)),
+            None => (self.feet.iter().sum::<Vector3<f64>>() / LEGS as f64, Vector2::zeros()),
+        };
+        let grad = if grad.norm() > MAX_GROUND_SLOPE { grad * (MAX_GROUND_SLOPE / grad.norm()) } else { grad };
+        mean.z + grad.dot(&(p - mean.xy()))
     }
 
     /// Leg `l`'s foot is feeling its way down for the ground.
@@ -620,7 +635,8 @@ impl Planner {
     fn crawl(&mut self, dt: f64, com: Vector2<f64>) {
         match self.crawl {
             CrawlStep::Swing { leg } => {
-                if leg < LEGS && self.swing[leg].is_some() {
+                // (a probing foot: the body waits, the next shift too)
+                if (leg < LEGS && self.swing[leg].is_some()) || (0..LEGS).any(|l| self.probing(l)) {
                     return;
                 }
                 // the swing is over (or none began): choose the next leg and shift for it
@@ -672,11 +688,13 @@ impl Planner {
                 }
             }
             CrawlStep::Shift { leg, elapsed, from, to } => {
-                let e = elapsed + dt;
+                // (the shift waits for a foot probing for the ground: its triangle counted it down)
+                let waiting = (0..LEGS).any(|l| self.probing(l));
+                let e = if waiting { elapsed } else { elapsed + dt };
                 let (k, _) = quintic(e / self.p.crawl_shift_s);
                 self.shift = from + k * (to - from);
                 let t = (e / self.p.crawl_shift_s).min(1.0);
-                self.shift_accel = if t < 1.0 { (60.0 * t - 180.0 * t * t + 120.0 * t * t * t) / (self.p.crawl_shift_s * self.p.crawl_shift_s) * (to - from) } else { Vector2::zeros() };
+                self.shift_accel = if t < 1.0 && !waiting { (60.0 * t - 180.0 * t * t + 120.0 * t * t * t) / (self.p.crawl_shift_s * self.p.crawl_shift_s) * (to - from) } else { Vector2::zeros() };
                 // (the swing waits for every other foot down: one may still be probing)
                 if e >= self.p.crawl_shift_s && (0..LEGS).all(|l| self.swing[l].is_none()) {
                     self.crawl = CrawlStep::Swing { leg };
@@ -860,5 +878,70 @@ mod tests {
         assert!(p.lift_offs > 30);
         assert_eq!((p.touchdowns_early, p.touchdowns_late), (0, 0));
         assert!(p.feet.iter().all(|f| f.z.abs() < 1e-12));
+    }
+
+    #[test]
+    fn footfalls_are_planned_on_the_footholds_plane_unless_one_foot_is_off_it() {
+        let mut p = planner();
+        // a 5° slope down along +x: the footholds on it, and the plan on it ahead of them
+        let slope = 5f64.to_radians().tan();
+        for f in p.feet.iter_mut() {
+            f.z = -slope * f.x;
+        }
+        let at = Vector2::new(0.5, 0.1);
+        assert!((p.ground_at(at) + slope * 0.5).abs() < 1e-12, "{}", p.ground_at(at));
+        // one foot 3 cm down a hole: the plane through the other three (flat)
+        for f in p.feet.iter_mut() {
+            f.z = 0.0;
+        }
+        p.feet[1].z = -0.03;
+        assert!(p.ground_at(at).abs() < 1e-12, "{}", p.ground_at(at));
+        // on the slope, one foot on a 3 cm stone: still the slope
+        for f in p.feet.iter_mut() {
+            f.z = -slope * f.x;
+        }
+        p.feet[2].z += 0.03;
+        assert!((p.ground_at(at) + slope * 0.5).abs() < 1e-12, "{}", p.ground_at(at));
+        // no slope beyond 20° is believed
+        for f in p.feet.iter_mut() {
+            f.z = -f.x;
+        }
+        assert!((p.ground_at(Vector2::new(1.0, 0.0)) + MAX_GROUND_SLOPE).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_crawl_waits_for_a_foot_probing_for_the_ground_and_its_shift_accelerates_the_body() {
+        let feet = [Vector3::new(0.3, -0.2, 0.0), Vector3::new(0.3, 0.2, 0.0), Vector3::new(-0.3, -0.2, 0.0), Vector3::new(-0.3, 0.2, 0.0)];
+        let mut p = Planner::new(walk_params(), Gait::Crawl, feet, Vector2::zeros(), 0.0);
+        p.command(Gait::Crawl, [0.1, 0.0, 0.0]);
+        let dt = 0.0025;
+        let (mut peak, mut last_v) = (0.0f64, Vector2::zeros());
+        // walk into a shift; its feed-forward acceleration is the velocity's rate
+        for _ in 0..40 {
+            let o = p.step(dt, [0.0; 3], Vector2::zeros(), &[standing(0.0); LEGS]);
+            let v = Vector2::new(o.velocity_world[0], o.velocity_world[1]);
+            let fd = (v - last_v) / dt;
+            let a = Vector2::new(o.accel_world[0], o.accel_world[1]);
+            // (the quintic's acceleration at the cycle's end against a difference of backward differences: its jerk, 0.6 m/s² a cycle, apart)
+            assert!((a - fd).norm() < 1.5, "accel {a:?} vs finite difference {fd:?}");
+            peak = peak.max(a.norm());
+            last_v = v;
+        }
+        assert!(matches!(p.crawl, CrawlStep::Shift { .. }) && peak > 0.5, "{:?}, peak {peak}", p.crawl);
+        // a foot starts probing: the body and the shift stop where they are
+        let at = p.feet[1];
+        p.swing[1] = Some(Swing { from: at, elapsed: 0.0, duration: 0.0, last: at, probe: Some(at), probe_m: 0.0 });
+        let mut probing = [standing(0.0); LEGS];
+        probing[1] = FootSense { force_z_n: 0.0, load_z_n: 0.0, height_m: f64::NAN, velocity_z_mps: -0.3, xy: Vector2::repeat(f64::NAN) };
+        for _ in 0..40 {
+            p.step(dt, [0.0; 3], Vector2::zeros(), &probing);
+        }
+        let (xy, shift, crawl) = (p.xy, p.shift, p.crawl);
+        for _ in 0..10 {
+            let o = p.step(dt, [0.0; 3], Vector2::zeros(), &probing);
+            assert_eq!(o.accel_world, [0.0, 0.0]);
+        }
+        assert!((p.xy - xy).norm() < 1e-12 && (p.shift - shift).norm() < 1e-12 && p.crawl == crawl, "moved while a foot probed");
+        assert!(p.probing(1));
     }
 }
