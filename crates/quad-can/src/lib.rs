@@ -3,8 +3,8 @@
 //! Owns: the moteus protocol as plain data in SI joint units ([`protocol`],
 //! built on mjbots' `moteus-protocol` codec), the diagnostic text channel
 //! ([`diagnostic`]), one small [`Transport`] trait with SocketCAN
-//! ([`socketcan`]), fdcanusb ([`fdcanusb`]) and simulated ([`sim`])
-//! implementations, the time frames take on the wire ([`wire`]), the per-cycle
+//! ([`socketcan`]), fdcanusb ([`fdcanusb`]), mjbots pi3hat over SPI
+//! ([`pi3hat`], with an emulated board) and simulated ([`sim`]) implementations, the time frames take on the wire ([`wire`]), the per-cycle
 //! scheduler over all buses ([`cycle`]), the bus planner ([`plan`]) and the
 //! protocol half of an emulated moteus ([`emulated`]).
 //!
@@ -16,6 +16,7 @@ pub mod diagnostic;
 pub mod emulated;
 pub mod fdcanusb;
 pub mod fuzzing;
+pub mod pi3hat;
 pub mod plan;
 pub mod protocol;
 pub mod sim;

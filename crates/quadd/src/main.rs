@@ -62,11 +62,15 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
         /// Drive the simulated robot (the default when no transport is named).
-        #[arg(long, conflicts_with_all = ["socketcan", "fdcanusb"])]
+        #[arg(long, conflicts_with_all = ["socketcan", "fdcanusb", "pi3hat"])]
         sim: bool,
         /// The simulator as fast as possible, deterministically, instead of in real time.
-        #[arg(long, conflicts_with_all = ["socketcan", "fdcanusb"])]
+        #[arg(long, conflicts_with_all = ["socketcan", "fdcanusb", "pi3hat"])]
         lockstep: bool,
+        /// The robot's mjbots pi3hat: its CAN-FD buses JC1–JC4 over the kernel's spidev
+        /// (/dev/spidev1.0, 1.1) and its IMU (/dev/spidev0.0). Not yet run on hardware.
+        #[arg(long, conflicts_with_all = ["socketcan", "fdcanusb"])]
+        pi3hat: bool,
         /// SocketCAN interfaces, one per bus in bus order: can0,can1,can2,can3.
         #[arg(long, value_delimiter = ',', conflicts_with = "fdcanusb")]
         socketcan: Option<Vec<String>>,
@@ -283,13 +287,14 @@ fn main() -> ExitCode {
         Command::Replay { file, json } => telemetry::run_replay(&file, json),
         Command::Gamepad { command: GamepadCommand::List { config } } => load_config(config.as_deref(), true).map(|c| (gamepad::list(&c.gamepad), true)),
         Command::Gamepad { command: GamepadCommand::Check { file, config, json } } => load_config(config.as_deref(), true).and_then(|c| gamepad::check_recording(&c, &file, json)).map(|t| (t, true)),
-        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet, log, log_opts, pad, ipc } => {
+        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, pi3hat, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet, log, log_opts, pad, ipc } => {
             if lockstep {
                 run_cmd::run(run_cmd::RunOptions { config, scenario, lockstep, summary_json, quiet, log, log_options: log_opts.options(), gamepad: pad.source() }).map(|t| (t, true))
             } else {
-                let link = match (socketcan, fdcanusb) {
-                    (Some(i), _) => rt_run::Link::SocketCan(i),
-                    (_, Some(p)) => rt_run::Link::Fdcanusb(p),
+                let link = match (socketcan, fdcanusb, pi3hat) {
+                    (Some(i), _, _) => rt_run::Link::SocketCan(i),
+                    (_, Some(p), _) => rt_run::Link::Fdcanusb(p),
+                    (_, _, true) => rt_run::Link::Pi3hat,
                     _ => rt_run::Link::Sim,
                 };
                 let rt = rt::RtSetup { fifo_priority: (!no_rt).then_some(rt_priority), cpu, lock_memory: !no_rt };

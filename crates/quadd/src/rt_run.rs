@@ -19,6 +19,7 @@ use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use crossbeam_queue::ArrayQueue;
 use nalgebra::Vector3;
 use quad_can::fdcanusb::FdcanusbTransport;
+use quad_can::pi3hat::{Pi3hatConfig, Pi3hatTransport, Spidev};
 use quad_can::socketcan::SocketCanTransport;
 use quad_can::{CommandLimits, JointUnits, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport};
 use quad_config::{RobotConfig, SERVOS};
@@ -42,6 +43,41 @@ pub enum Link {
     SocketCan(Vec<String>),
     /// fdcanusb devices, one per bus in bus order.
     Fdcanusb(Vec<PathBuf>),
+    /// The mjbots pi3hat over the kernel's spidev (its buses JC1–JC4 are the map's 1–4), and its IMU.
+    Pi3hat,
+}
+
+/// The pi3hat over spidev, set up for the map's buses and its IMU.
+fn open_pi3hat(buses: &[u8]) -> Result<Pi3hatTransport<Spidev>, String> {
+    let spi = Spidev::open(buses, true).map_err(|e| e.to_string())?;
+    Pi3hatTransport::new(spi, &Pi3hatConfig::fd(buses)).map_err(|e| e.to_string())
+}
+
+/// The pi3hat's attitude sample in the controller's terms.
+fn pi3hat_imu(t: &mut Pi3hatTransport<Spidev>) -> Option<ImuInput> {
+    let a = t.attitude().ok().flatten()?.z_up();
+    Some(ImuInput { valid: true, attitude_wxyz: a.quaternion, rate_rad_s: a.rate_rad_s, accel_mps2: a.accel_mps2 })
+}
+
+/// Before anything moves: the pi3hat's IMU gives samples, and reads about +1 g
+/// up on a robot lying still and near level (a wrong axis or sign convention
+/// would make the controller lean the wrong way).
+fn check_pi3hat_imu(t: &mut Pi3hatTransport<Spidev>, g: f64) -> Result<(), String> {
+    let start = t.now();
+    while t.now() - start < 500_000_000 {
+        if let Some(s) = pi3hat_imu(t) {
+            let [x, y, z] = s.accel_mps2;
+            let norm = (x * x + y * y + z * z).sqrt();
+            if !(0.8 * g..=1.2 * g).contains(&norm) || z < 0.9 * norm {
+                return Err(format!(
+                    "the pi3hat's IMU reads a specific force of [{x:.2}, {y:.2}, {z:.2}] m/s² (robot axes: +x forward, +y left, +z up); lying still and level it must be about [0, 0, {g:.2}]: is the board mounted as the configuration says, or its axis convention not what this transport assumes? Nothing was moved."
+                ));
+            }
+            return Ok(());
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    Err("the pi3hat's IMU gave no attitude sample in 0.5 s (register 34 stayed empty); nothing was moved".into())
 }
 
 /// Options of a real-time run.
@@ -163,9 +199,9 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     }
     let buses = map.buses();
     params.period_s = 1.0 / rate;
-    if hardware {
+    if hardware && !matches!(opts.link, Link::Pi3hat) {
         params.imu_available = false;
-        eprintln!("warning: no IMU on this transport (the pi3hat's comes with the Pi issue): the attitude is taken as level and tilt is not checked");
+        eprintln!("warning: no IMU on this transport (the pi3hat has one: --pi3hat): the attitude is taken as level and tilt is not checked");
     }
     let period_ns = (1e9 / rate).round() as u64;
     let frames = opts.log.as_ref().map(|_| Arc::new(ArrayQueue::new(2048)));
@@ -199,11 +235,21 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         }
         Link::SocketCan(ifaces) => pair(&buses, ifaces.clone(), "--socketcan")?,
         Link::Fdcanusb(paths) => pair(&buses, paths.iter().map(|p| p.display().to_string()).collect(), "--fdcanusb")?,
+        Link::Pi3hat => {
+            if let Some(b) = buses.iter().find(|&&b| !(1..=4).contains(&b)) {
+                return Err(format!("--pi3hat: the servo map puts servos on bus {b}; the pi3hat's CAN-FD buses for moteus are JC1–JC4 (1–4)"));
+            }
+            buses.iter().map(|&b| (b, quad_can::pi3hat::bus_port(b).map_or("?", |(p, _)| p.spidev_path()).to_string())).collect()
+        }
     };
     // nothing moves servos whose configuration differs from the file
     let refs: Vec<(u8, &str)> = link_paths.iter().map(|(b, p)| (*b, p.as_str())).collect();
     let checked = match &opts.link {
         Link::SocketCan(_) => SocketCanTransport::open(&refs).map_err(|e| e.to_string()).and_then(|mut t| crate::servos_cmd::verify(&mut t, &cfg)),
+        Link::Pi3hat => open_pi3hat(&buses).and_then(|mut t| {
+            check_pi3hat_imu(&mut t, cfg.control.gravity_mps2)?;
+            crate::servos_cmd::verify(&mut t, &cfg)
+        }),
         _ => FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string()).and_then(|mut t| crate::servos_cmd::verify(&mut t, &cfg)),
     };
     let refused = match checked {
@@ -232,6 +278,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         Link::Sim => "real-time simulation",
         Link::SocketCan(_) => "socketcan",
         Link::Fdcanusb(_) => "fdcanusb",
+        Link::Pi3hat => "pi3hat",
     };
     let meta = crate::telemetry::log_meta(&cfg, &params, rate, source)?;
     // without IPC the run goes on (driven by its scenario), and says so
@@ -276,6 +323,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
                 Link::Sim => "simulated in real time",
                 Link::SocketCan(_) => "over SocketCAN",
                 Link::Fdcanusb(_) => "over fdcanusb",
+                Link::Pi3hat => "over the pi3hat",
             },
             cfg.file.display(),
             scenario.file.display(),
@@ -302,11 +350,26 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             let stats = match link {
                 Link::SocketCan(_) => {
                     let t = SocketCanTransport::open(&refs).map_err(|e| e.to_string())?;
-                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub)
+                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub, |_| None)
                 }
-                _ => {
+                Link::Pi3hat => {
+                    let buses: Vec<u8> = refs.iter().map(|(b, _)| *b).collect();
+                    let t = open_pi3hat(&buses)?;
+                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub, pi3hat_imu)
+                }
+                Link::Sim => {
                     let t = FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string())?;
-                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub)
+                    let imu = |_: &mut FdcanusbTransport| {
+                        mb_rt.imu.pop().map(|s| {
+                            let q = s.attitude.quaternion();
+                            ImuInput { valid: true, attitude_wxyz: [q.w, q.i, q.j, q.k], rate_rad_s: s.rate_rad_s.into(), accel_mps2: s.accel_mps2.into() }
+                        })
+                    };
+                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub, imu)
+                }
+                Link::Fdcanusb(_) => {
+                    let t = FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string())?;
+                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub, |_| None)
                 }
             }?;
             Ok((stats, [warnings, done].concat(), bus_pub.as_ref().map_or((0, 0), |b| (b.published, b.failures))))
@@ -551,7 +614,15 @@ fn pair(buses: &[u8], devices: Vec<String>, flag: &str) -> Result<Vec<(u8, Strin
 
 /// The loop: wait for the deadline, one bus exchange, one cycle function,
 /// hand the record over, never wait for anyone. Ends with a stop to every servo.
-fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailboxes, period_ns: u64, state_bus: &mut Option<crate::ipc::StateBus>) -> Result<LoopStats, String> {
+/// `read_imu`: this cycle's IMU sample, if one came (the simulator's queue, the pi3hat's register).
+fn rt_loop<T: Transport>(
+    mut bus: ServoBus<T>,
+    mut ctrl: Controller,
+    mb: &Mailboxes,
+    period_ns: u64,
+    state_bus: &mut Option<crate::ipc::StateBus>,
+    mut read_imu: impl FnMut(&mut T) -> Option<ImuInput>,
+) -> Result<LoopStats, String> {
     let mut commands = [ServoCommand::Query; SERVOS];
     let mut op = OperatorCommand::default();
     let (mut seen_estop, mut held) = (0u32, None::<OperatorCommand>);
@@ -581,9 +652,8 @@ fn rt_loop<T: Transport>(mut bus: ServoBus<T>, mut ctrl: Controller, mb: &Mailbo
             }
             // a sample is valid for the cycle it arrives in: a stalled IMU is a missing one
             imu.valid = false;
-            if let Some(s) = mb.imu.pop() {
-                let q = s.attitude.quaternion();
-                imu = ImuInput { valid: true, attitude_wxyz: [q.w, q.i, q.j, q.k], rate_rad_s: s.rate_rad_s.into(), accel_mps2: s.accel_mps2.into() };
+            if let Some(s) = read_imu(&mut bus.transport) {
+                imu = s;
             }
             // replies are due at the bus share of the period from the deadline (not from a
             // late wake-up), on the transport's own clock
