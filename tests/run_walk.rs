@@ -2,8 +2,8 @@
 //! summary's `truth_start`/`truth_end`, `yaw_change_rad`, `fell`, `steps`),
 //! which the controller never sees: `quadd run --sim --lockstep` with the
 //! issue's scenarios — a 60 s trot at 0.5 m/s, a 30 s crawl at 0.1 m/s,
-//! turning in place, walking sideways, a crawl becoming a trot without
-//! stopping, a push while trotting, a step up onto a block and down into a
+//! turning in place, walking sideways, a crawl becoming a trot (and a trot a
+//! crawl) without stopping, a push while trotting, a step up onto a block and down into a
 //! hole (touchdown sensed from the servos) — each ending with a `stop` that stands.
 
 use std::path::PathBuf;
@@ -163,8 +163,10 @@ fn standing_a_push_is_stepped_off_up_to_100_n() {
         let (before, s) = (seg(&v, 0.5), seg(&v, 6.0));
         assert_eq!(before["steps"], 0, "{name}: stepped before the push: {before}");
         assert_eq!(s["state_end"], "standing", "{name}: {s}");
-        // the stepping response, in the summary (measured: 2, 3, 3 steps)
+        // the stepping response, in the summary (measured: 2, 3, 3 steps), and the
+        // margin it restored: K fell below the stepping threshold (0.06 m) and ends above it
         assert!(s["steps"].as_u64().unwrap() >= 1, "{name}: no step: {s}");
+        assert!(f(&s["min_margin_k_m"]) < 0.06 && f(&s["end_margin_k_m"]) > 0.06, "{name}: {s}");
         assert!(f(&s["max_tilt_rad"]) < 0.2 && f(&s["min_height_m"]) > 0.2, "{name}: {s}");
     }
     // a gentle push is stood off without a step
@@ -189,6 +191,22 @@ fn a_crawl_becomes_a_trot_without_stopping_and_a_push_while_trotting_is_walked_o
     let push = seg(&v, 14.0);
     assert_eq!(push["state_end"], "walking");
     assert!(push["steps"].as_u64().unwrap() > 0 && f(&push["max_tilt_rad"]) < 0.3, "{push}");
+    stands_at_the_end(&v);
+}
+
+#[test]
+fn a_trot_becomes_a_crawl_and_a_trot_again_without_stopping() {
+    let v =
+        run("trot-crawl-trot", &format!("duration = 30.0\n{STAND}{}{}{}{}", walk(5.0, "trot", [0.3, 0.0, 0.0]), walk(10.0, "crawl", [0.1, 0.0, 0.0]), walk(18.0, "trot", [0.2, 0.0, 0.0]), stop(22.0)));
+    // walking throughout (measured: 0.298, 0.108 and 0.240 m/s): the crawl takes over
+    // after a trot cycle at its speed, the trot at once
+    for (t0, at_least) in [(5.0, 0.25), (10.0, 0.08), (18.0, 0.15)] {
+        let s = seg(&v, t0);
+        let (fwd, _) = travel(s);
+        assert_eq!(s["state_end"], "walking", "{s}");
+        assert!(fwd / (f(&s["t1"]) - t0) >= at_least, "from {t0} s: {:.3} m/s", fwd / (f(&s["t1"]) - t0));
+        assert!(f(&s["max_tilt_rad"]) < 0.15, "{s}");
+    }
     stands_at_the_end(&v);
 }
 

@@ -69,7 +69,9 @@ pub mod reg {
 }
 
 /// What each version register must read for this transport to drive the board.
-pub const CAN_VERSIONS: std::ops::RangeInclusive<u8> = 2..=4;
+/// (Version 3 takes a 21-byte CAN configuration, version 2 has no status check
+/// byte and no configuration registers: this transport speaks 4, v1.0.0's.)
+pub const CAN_VERSIONS: std::ops::RangeInclusive<u8> = 4..=4;
 pub const ATTITUDE_VERSION: u8 = 0x20;
 
 /// One of the three SPI slaves.
@@ -213,7 +215,8 @@ pub const CAN_CONFIG_LEN: usize = 25;
 
 impl CanConfig {
     /// What the library writes by default, and what QUAD V2's moteus buses run:
-    /// 1 Mbit/s nominal, 5 Mbit/s data, FD with bit-rate switch, retransmission on.
+    /// 1 Mbit/s nominal, 5 Mbit/s data, FD with bit-rate switch, retransmission on,
+    /// frames nobody acknowledges cancelled after 50 ms (an unpowered servo does not stall its bus).
     pub const FD_1M_5M: CanConfig = CanConfig {
         slow_bitrate: 1_000_000,
         fast_bitrate: 5_000_000,
@@ -224,7 +227,7 @@ impl CanConfig {
         bus_monitor: false,
         std_timing: [-1; 4],
         fd_timing: [-1; 4],
-        cancel_all_ms: 0,
+        cancel_all_ms: 50,
     };
 
     /// The firmware's power-up default for JC5: 125 kbit/s classic CAN.
@@ -302,8 +305,14 @@ pub struct Attitude {
     /// world ← board, (w, x, y, z).
     pub quaternion: [f32; 4],
     pub rate_dps: [f32; 3],
+    /// The filter's acceleration, board axes: the accelerometer's reading less
+    /// gravity (`fw/imu.cc` fills it from `AttitudeReference::acceleration_mps2`),
+    /// so about zero at rest.
     pub accel_mps2: [f32; 3],
 }
+
+/// The gravity the board's filter takes out of its acceleration, m/s² (`fw/attitude_reference.h`).
+pub const FILTER_GRAVITY_MPS2: f64 = 9.81;
 
 /// The attitude register's bytes the transport reads: present, filter
 /// time, the quaternion, the rates and the accelerations (the library reads
@@ -317,9 +326,9 @@ pub struct AttitudeZUp {
     /// world ← body, (w, x, y, z).
     pub quaternion: [f64; 4],
     pub rate_rad_s: [f64; 3],
-    /// Specific force, m/s² (at rest +g along +z when level, if the board reports
-    /// specific force: the sign is not verified on hardware, so the daemon checks
-    /// it at start-up against a robot lying still).
+    /// Specific force, body axes, m/s²: the filter's acceleration with its gravity
+    /// put back through the attitude (+g along +z at rest, level). Not verified
+    /// on hardware: the daemon checks it against a robot lying still before anything moves.
     pub accel_mps2: [f64; 3],
 }
 
@@ -330,7 +339,14 @@ impl Attitude {
     pub fn z_up(&self) -> AttitudeZUp {
         let [w, x, y, z] = self.quaternion.map(|v| v as f64);
         let flip = |v: [f32; 3], k: f64| [v[0] as f64 * k, -(v[1] as f64) * k, -(v[2] as f64) * k];
-        AttitudeZUp { quaternion: [w, x, -y, -z], rate_rad_s: flip(self.rate_dps, std::f64::consts::PI / 180.0), accel_mps2: flip(self.accel_mps2, 1.0) }
+        let q = [w, x, -y, -z];
+        let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let [w, x, y, z] = q.map(|v| v / n);
+        // world-up in body axes: the last row of world ← body
+        let up = [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)];
+        let a = flip(self.accel_mps2, 1.0);
+        let g = FILTER_GRAVITY_MPS2;
+        AttitudeZUp { quaternion: q, rate_rad_s: flip(self.rate_dps, std::f64::consts::PI / 180.0), accel_mps2: [a[0] + g * up[0], a[1] + g * up[1], a[2] + g * up[2]] }
     }
 
     /// None when the register is empty (no new sample since the last read).
@@ -375,9 +391,10 @@ pub struct Pi3hatConfig {
 }
 
 impl Pi3hatConfig {
-    /// `buses` at 1/5 Mbit/s CAN-FD, the IMU at the library's defaults.
+    /// `buses` at 1/5 Mbit/s CAN-FD, the IMU without a mounting rotation at its
+    /// fastest, 1 kHz (a loop faster than 400 Hz gets a fresh sample every cycle).
     pub fn fd(buses: &[u8]) -> Pi3hatConfig {
-        Pi3hatConfig { buses: buses.iter().map(|&b| (b, CanConfig::FD_1M_5M)).collect(), imu: Some(ImuConfig::DEFAULT) }
+        Pi3hatConfig { buses: buses.iter().map(|&b| (b, CanConfig::FD_1M_5M)).collect(), imu: Some(ImuConfig { rate_hz: 1000, ..ImuConfig::DEFAULT }) }
     }
 }
 
@@ -486,22 +503,21 @@ impl<S: Spi> Pi3hatTransport<S> {
         Ok(Attitude::decode(&b))
     }
 
-    /// Reads every received frame the used processors hold into the queue.
+    /// Reads the received frames the used processors' status registers list
+    /// (up to six each: one status read per processor, as the library does, so a
+    /// busy bus cannot hold the poll past its deadline) into the queue.
     fn poll(&mut self) -> Result<(), TransportError> {
         for p in Processor::ALL {
             if !self.polled[p.index()] {
                 continue;
             }
-            loop {
+            {
                 let mut status = [0u8; RX_STATUS_LEN];
                 self.spi.read(p, reg::RX_STATUS, &mut status)?;
                 let sum = status[..6].iter().fold(0u8, |a, &b| a.wrapping_add(b));
                 if !sum != status[6] {
                     self.stats.bad_status += 1;
-                    break;
-                }
-                if sum == 0 {
-                    break;
+                    continue;
                 }
                 for &size in &status[..6] {
                     if size == 0 {
@@ -678,7 +694,8 @@ impl Spidev {
         let address = [register];
         let t = [
             SpiIocTransfer { tx_buf: address.as_ptr() as u64, len: 1, speed_hz: SPI_SPEED_HZ, delay_usecs: (ADDRESS_SETUP_NS / 1000) as u16, bits_per_word: 8, ..Default::default() },
-            SpiIocTransfer { tx_buf: tx as u64, rx_buf: rx as u64, len: len as u32, speed_hz: SPI_SPEED_HZ, bits_per_word: 8, ..Default::default() },
+            // (and the same pause before chip select rises; the one before it falls is the gap between ioctls)
+            SpiIocTransfer { tx_buf: tx as u64, rx_buf: rx as u64, len: len as u32, speed_hz: SPI_SPEED_HZ, delay_usecs: (ADDRESS_SETUP_NS / 1000) as u16, bits_per_word: 8, ..Default::default() },
         ];
         // SAFETY: both transfers point at buffers live for the call, of the lengths given.
         let r = unsafe { libc::ioctl(f.as_raw_fd(), SPI_IOC_MESSAGE_2 as _, t.as_ptr()) };
@@ -821,7 +838,7 @@ impl<T: Transport> Spi for EmulatedPi3hat<T> {
             reg::RX_STATUS => {
                 let mut s = [0u8; RX_STATUS_LEN];
                 for (k, (_, f)) in self.procs[p.index()].rx.iter().take(6).enumerate() {
-                    s[k] = f.size + 5;
+                    s[k] = f.size.min(64) + 5;
                 }
                 s[6] = !s[..6].iter().fold(0u8, |a, &b| a.wrapping_add(b));
                 put(buf, &s);
@@ -829,7 +846,7 @@ impl<T: Transport> Spi for EmulatedPi3hat<T> {
             reg::RX_FRAME => {
                 if let Some((port, f)) = self.procs[p.index()].rx.pop_front() {
                     let mut out = [0u8; MAX_FRAME_BYTES];
-                    let n = encode_rx(port, f.arbitration_id, &f.data[..f.size as usize], &mut out);
+                    let n = encode_rx(port, f.arbitration_id, &f.data[..(f.size as usize).min(64)], &mut out);
                     put(buf, &out[..n]);
                 }
             }
@@ -947,7 +964,7 @@ mod tests {
         let i = ImuConfig::FIRMWARE_DEFAULT.encode();
         assert_eq!(ImuConfig::decode(&i), ImuConfig::FIRMWARE_DEFAULT);
         assert_eq!(&i[12..], &400u32.to_le_bytes());
-        let a = Attitude { quaternion: [1.0, 0.0, 0.0, 0.0], rate_dps: [1.0, 2.0, 3.0], accel_mps2: [0.0, 0.0, -9.81] };
+        let a = Attitude { quaternion: [1.0, 0.0, 0.0, 0.0], rate_dps: [1.0, 2.0, 3.0], accel_mps2: [0.1, 0.0, -0.2] };
         assert_eq!(Attitude::decode(&a.encode()), Some(a));
         assert_eq!(Attitude::decode(&[0; ATTITUDE_LEN]), None);
     }
@@ -956,12 +973,18 @@ mod tests {
     fn the_board_s_z_down_attitude_becomes_z_up() {
         // turned 30° right (about the board's +z, down), rolling right at 10°/s, lying still
         let (c, s) = (15f32.to_radians().cos(), 15f32.to_radians().sin());
-        let a = Attitude { quaternion: [c, 0.0, 0.0, s], rate_dps: [10.0, 0.0, 0.0], accel_mps2: [0.0, 0.0, -9.81] };
+        let a = Attitude { quaternion: [c, 0.0, 0.0, s], rate_dps: [10.0, 0.0, 0.0], accel_mps2: [0.0, 0.0, 0.0] };
         let z = a.z_up();
         // z up: turned 30° clockwise seen from above is a negative yaw; the roll rate keeps its sign
         let yaw = 2.0 * z.quaternion[3].atan2(z.quaternion[0]);
         assert!((yaw + 30f64.to_radians()).abs() < 1e-6, "{yaw}");
         assert!((z.rate_rad_s[0] - 10f64.to_radians()).abs() < 1e-6 && z.rate_rad_s[1] == 0.0);
-        assert!((z.accel_mps2[2] - 9.81).abs() < 1e-5, "{:?}", z.accel_mps2);
+        // lying still the filter's acceleration is zero; the specific force, gravity put back, is +g up
+        assert!((z.accel_mps2[2] - 9.81).abs() < 1e-5 && z.accel_mps2[0].abs() < 1e-6, "{:?}", z.accel_mps2);
+        // pitched 90° nose down (−90° about the board's +y, which points right): up is the body's −x
+        // (the specific force, +g up, lies along the x axis)
+        let h = std::f32::consts::FRAC_1_SQRT_2;
+        let down = Attitude { quaternion: [h, 0.0, -h, 0.0], ..Default::default() }.z_up();
+        assert!((down.accel_mps2[0].abs() - 9.81).abs() < 1e-4 && down.accel_mps2[2].abs() < 1e-4, "{:?}", down.accel_mps2);
     }
 }

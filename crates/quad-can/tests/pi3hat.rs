@@ -91,7 +91,7 @@ fn the_transport_configures_the_board_and_reads_the_configuration_back() {
     let t = Pi3hatTransport::new(b, &Pi3hatConfig::fd(&[1, 5])).unwrap();
     assert_eq!(t.buses(), &[1, 5]);
     assert_eq!(t.spi().can_config(5), Some(CanConfig::FD_1M_5M));
-    assert_eq!(t.spi().imu_config(), ImuConfig::DEFAULT);
+    assert_eq!(t.spi().imu_config(), ImuConfig { rate_hz: 1000, ..ImuConfig::DEFAULT });
 
     // a board that does not take the configuration: the error names the bus and both values
     let mut b = board();
@@ -117,7 +117,7 @@ fn a_board_that_is_not_a_pi3hat_is_refused_and_a_bus_beyond_jc5_does_not_exist()
 fn the_attitude_is_read_once_per_sample() {
     let mut t = Pi3hatTransport::new(board(), &Pi3hatConfig::fd(&[1])).unwrap();
     assert_eq!(t.attitude().unwrap(), None, "no sample yet");
-    let a = Attitude { quaternion: [0.9998477, 0.0174524, 0.0, 0.0], rate_dps: [0.5, -0.25, 0.0], accel_mps2: [0.0, 0.17, -9.8] };
+    let a = Attitude { quaternion: [0.9998477, 0.0174524, 0.0, 0.0], rate_dps: [0.5, -0.25, 0.0], accel_mps2: [0.0, 0.02, -0.01] };
     t.spi_mut().set_attitude(a);
     assert_eq!(t.attitude().unwrap(), Some(a));
     assert_eq!(t.attitude().unwrap(), None, "the same sample is not read twice");

@@ -242,14 +242,15 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             buses.iter().map(|&b| (b, quad_can::pi3hat::bus_port(b).map_or("?", |(p, _)| p.spidev_path()).to_string())).collect()
         }
     };
+    // nothing moves on a pi3hat whose IMU does not read gravity as the controller expects
+    if matches!(opts.link, Link::Pi3hat) {
+        open_pi3hat(&buses).and_then(|mut t| check_pi3hat_imu(&mut t, cfg.control.gravity_mps2))?;
+    }
     // nothing moves servos whose configuration differs from the file
     let refs: Vec<(u8, &str)> = link_paths.iter().map(|(b, p)| (*b, p.as_str())).collect();
     let checked = match &opts.link {
         Link::SocketCan(_) => SocketCanTransport::open(&refs).map_err(|e| e.to_string()).and_then(|mut t| crate::servos_cmd::verify(&mut t, &cfg)),
-        Link::Pi3hat => open_pi3hat(&buses).and_then(|mut t| {
-            check_pi3hat_imu(&mut t, cfg.control.gravity_mps2)?;
-            crate::servos_cmd::verify(&mut t, &cfg)
-        }),
+        Link::Pi3hat => open_pi3hat(&buses).and_then(|mut t| crate::servos_cmd::verify(&mut t, &cfg)),
         _ => FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string()).and_then(|mut t| crate::servos_cmd::verify(&mut t, &cfg)),
     };
     let refused = match checked {

@@ -118,6 +118,8 @@ pub(crate) struct Segment {
     /// The smallest stability margins the controller computed: K (Eq. 7) and the static one, m.
     min_margin_k: f64,
     min_static_margin: f64,
+    /// K at the segment's end (the last record's): a stepping response restored it, or not.
+    end_margin_k: f64,
     pub(crate) command: Option<String>,
 }
 
@@ -152,6 +154,7 @@ impl Segment {
             mass_kg: s.mass_kg,
             min_margin_k: f64::INFINITY,
             min_static_margin: f64::INFINITY,
+            end_margin_k: f64::NAN,
             command: None,
         }
     }
@@ -179,6 +182,7 @@ impl Segment {
         // (NaN, no support polygon, is skipped: min ignores it)
         self.min_margin_k = self.min_margin_k.min(rec.margin_k);
         self.min_static_margin = self.min_static_margin.min(rec.static_margin_m);
+        self.end_margin_k = rec.margin_k;
         if rec.state == State::Standing {
             // a non-finite estimate is an infinite error, not a missing one
             let eh = if rec.estimate.height_m.is_finite() { (rec.estimate.height_m - p[2]).abs() } else { f64::INFINITY };
@@ -217,6 +221,7 @@ impl Segment {
             "ground_not_found": self.touchdowns_end[2] - self.touchdowns_start[2],
             "min_margin_k_m": num(self.min_margin_k),
             "min_static_margin_m": num(self.min_static_margin),
+            "end_margin_k_m": num(self.end_margin_k),
             "actuator_work_j": self.work_end_j - self.work_start_j,
             "cost_of_transport": num(self.cost_of_transport()),
             "estimate_error": {
