@@ -474,6 +474,11 @@ pub fn list(cfg: &Gamepad) -> String {
     lines.join("\n")
 }
 
+/// The event device the configuration picks, if one is readable here (`quadd doctor`).
+pub fn configured(cfg: &Gamepad) -> Option<PathBuf> {
+    find(cfg, &None).map(|(p, _)| p)
+}
+
 /// Where the pad's inputs come from.
 pub enum PadSource {
     /// A device, read on its own thread.

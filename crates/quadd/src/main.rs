@@ -12,6 +12,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bus_cmd;
+mod doctor;
 mod gamepad;
 mod inbox;
 mod ipc;
@@ -21,6 +22,7 @@ mod model_cmd;
 mod report;
 mod rt;
 mod rt_run;
+mod rt_test;
 mod run_cmd;
 mod scenario;
 mod servos_cmd;
@@ -181,6 +183,41 @@ enum Command {
         #[command(subcommand)]
         command: servos_cmd::ServosCommand,
     },
+    /// What this machine has of what the robot needs (kernel, governor, isolated
+    /// cores, real-time limits, CAN interfaces, the pi3hat, an fdcanusb, the
+    /// gamepad), each problem with the command that fixes it. Fails if something stops the robot.
+    Doctor {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+        /// Read /sys, /proc and /dev below this directory instead, and probe no device (tests).
+        #[arg(long, hide = true)]
+        root: Option<PathBuf>,
+    },
+    /// The loop's wake-up lateness on this machine at the loop's rate, cyclictest-style:
+    /// a thread set up as the control loop's (SCHED_FIFO, mlockall, CPU) doing no work.
+    RtTest {
+        /// How long to measure, s.
+        #[arg(long, default_value_t = 10.0, allow_hyphen_values = true)]
+        seconds: f64,
+        /// Rate, Hz (default: the configuration's loop rate).
+        #[arg(long, allow_hyphen_values = true)]
+        rate: Option<f64>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// SCHED_FIFO priority of the measuring thread (1–99).
+        #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(u8).range(1..=99))]
+        rt_priority: u8,
+        /// Pin the measuring thread to this CPU.
+        #[arg(long)]
+        cpu: Option<usize>,
+        /// No SCHED_FIFO and no mlockall.
+        #[arg(long)]
+        no_rt: bool,
+        #[arg(long)]
+        json: bool,
+    },
     /// The CAN buses: planning what they carry.
     Bus {
         /// Robot configuration (servo ids and buses).
@@ -273,6 +310,11 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Model { config, json, command } => model_cmd::run(config.as_deref(), json, command).map(|t| (t, true)),
         Command::Bus { config, json, command } => bus_cmd::run(config.as_deref(), json, command),
+        Command::Doctor { config, json, root } => doctor::run(config.as_deref(), json, root),
+        Command::RtTest { seconds, rate, config, rt_priority, cpu, no_rt, json } => load_config(config.as_deref(), true).and_then(|cfg| {
+            let rt = rt::RtSetup { fifo_priority: (!no_rt).then_some(rt_priority), cpu, lock_memory: !no_rt };
+            rt_test::run(&rt_test::RtTestOptions { seconds, rate_hz: rate.unwrap_or(cfg.control.loop_rate_hz), rt, json }).map(|t| (t, true))
+        }),
         Command::Servos { config, command } => servos_cmd::run(config.as_deref(), command),
         Command::Sim { config, command } => sim_cmd::run(config.as_deref(), command).map(|t| (t, true)),
         Command::Log { command: Some(command), .. } => telemetry::run_log(command),

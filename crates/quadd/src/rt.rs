@@ -74,10 +74,16 @@ impl Histogram {
         for (us, &n) in self.buckets.iter().enumerate() {
             seen += n;
             if seen >= want {
-                return Some(us as f64 + 1.0);
+                // (the bucket's upper edge, but never above the largest value seen)
+                return Some((us as f64 + 1.0).min(self.max_us()));
             }
         }
         Some(self.max_ns as f64 / 1000.0)
+    }
+
+    /// Each non-empty 1 µs bucket's lower edge (µs) and count, then the values beyond the last bucket.
+    pub fn iter_us(&self) -> impl Iterator<Item = (f64, u64)> + '_ {
+        self.buckets.iter().enumerate().filter(|(_, n)| **n > 0).map(|(us, &n)| (us as f64, n)).chain((self.over > 0).then_some((Self::BUCKETS as f64, self.over)))
     }
 
     pub fn max_us(&self) -> f64 {
