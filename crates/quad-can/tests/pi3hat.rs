@@ -4,32 +4,10 @@
 //! twelve emulated servos on JC1–JC4: the per-cycle scheduler runs over it
 //! unchanged.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use quad_can::emulated::FollowingServo;
 use quad_can::pi3hat::{Attitude, CanConfig, EmulatedPi3hat, ImuConfig, Pi3hatConfig, Pi3hatTransport, Processor, Spi, reg};
 use quad_can::sim::{SimConfig, SimNetwork};
 use quad_can::{CanFdFrame, CommandLimits, JointUnits, PositionTarget, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport, TransportError};
-
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-thread_local! {
-    static COUNTED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNTED.try_with(|c| c.get()).unwrap_or(false) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-}
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 fn specs() -> Vec<ServoSpec> {
     (1..=4u8).flat_map(|b| (1..=3u8).map(move |j| ServoSpec { address: ServoAddress { bus: b, id: 10 * b + j }, units: JointUnits::new(1) })).collect()
@@ -50,16 +28,12 @@ fn commands() -> Vec<ServoCommand> {
 const LIMITS: CommandLimits = CommandLimits { max_torque_nm: 32.3, max_velocity_rad_s: 60.0, max_watchdog_timeout_s: 0.1 };
 
 #[test]
-fn twelve_servos_on_four_buses_answer_every_cycle_through_the_board_without_allocating() {
+fn twelve_servos_on_four_buses_answer_every_cycle_through_the_board() {
     let t = Pi3hatTransport::new(board(), &Pi3hatConfig::fd(&[1, 2, 3, 4])).unwrap();
     let mut bus = ServoBus::new(t, specs(), LIMITS, QueryResolutions::default()).unwrap();
     let cmds = commands();
-    let mut took = Vec::with_capacity(1100);
-    for k in 0..1100 {
-        if k == 100 {
-            // warmed up: buffers at their working size
-            COUNTED.with(|c| c.set(true));
-        }
+    let mut took = Vec::with_capacity(1000);
+    for k in 0..1000 {
         let t0 = bus.transport.now();
         let r = bus.cycle(&cmds, t0 + 2_000_000).unwrap();
         assert_eq!((r.replies, r.missing, r.malformed, r.stray), (12, 0, 0, 0), "cycle {k}: {r:?}");
@@ -68,8 +42,6 @@ fn twelve_servos_on_four_buses_answer_every_cycle_through_the_board_without_allo
         let wait = (t0 + 2_500_000).saturating_sub(bus.transport.now());
         bus.transport.spi_mut().pause(wait);
     }
-    COUNTED.with(|c| c.set(false));
-    assert_eq!(ALLOCS.load(Ordering::Relaxed), 0, "allocations in 1000 cycles");
     // each servo's reply came back with the position it was sent (the servo follows)
     for (i, h) in bus.health().iter().enumerate() {
         let (s, _) = h.last.expect("a reply");

@@ -82,15 +82,8 @@ enum Command {
         /// Loop rate, Hz (default: the configuration's; checked against what the buses carry).
         #[arg(long, allow_hyphen_values = true)]
         rate: Option<f64>,
-        /// SCHED_FIFO priority of the loop's thread (1–99).
-        #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(u8).range(1..=99))]
-        rt_priority: u8,
-        /// Pin the loop's thread to this CPU.
-        #[arg(long)]
-        cpu: Option<usize>,
-        /// No SCHED_FIFO and no mlockall (measurements without real-time scheduling).
-        #[arg(long)]
-        no_rt: bool,
+        #[command(flatten)]
+        rt: RtArgs,
         /// The scripted run (default: `scenarios/demo.toml` next to the configuration).
         #[arg(long)]
         scenario: Option<PathBuf>,
@@ -206,15 +199,8 @@ enum Command {
         rate: Option<f64>,
         #[arg(long)]
         config: Option<PathBuf>,
-        /// SCHED_FIFO priority of the measuring thread (1–99).
-        #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(u8).range(1..=99))]
-        rt_priority: u8,
-        /// Pin the measuring thread to this CPU.
-        #[arg(long)]
-        cpu: Option<usize>,
-        /// No SCHED_FIFO and no mlockall.
-        #[arg(long)]
-        no_rt: bool,
+        #[command(flatten)]
+        rt: RtArgs,
         #[arg(long)]
         json: bool,
     },
@@ -229,6 +215,26 @@ enum Command {
         #[command(subcommand)]
         command: bus_cmd::BusCommand,
     },
+}
+
+/// The loop thread's real-time setup (`run`, and `rt-test`, which measures it).
+#[derive(clap::Args, Clone, Copy)]
+struct RtArgs {
+    /// SCHED_FIFO priority of the loop's thread (1–99).
+    #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(u8).range(1..=99))]
+    rt_priority: u8,
+    /// Pin the loop's thread to this CPU.
+    #[arg(long)]
+    cpu: Option<usize>,
+    /// No SCHED_FIFO and no mlockall (measurements without real-time scheduling).
+    #[arg(long)]
+    no_rt: bool,
+}
+
+impl RtArgs {
+    fn setup(&self) -> rt::RtSetup {
+        rt::RtSetup { fifo_priority: (!self.no_rt).then_some(self.rt_priority), cpu: self.cpu, lock_memory: !self.no_rt }
+    }
 }
 
 /// How logs are written.
@@ -311,10 +317,8 @@ fn main() -> ExitCode {
         Command::Model { config, json, command } => model_cmd::run(config.as_deref(), json, command).map(|t| (t, true)),
         Command::Bus { config, json, command } => bus_cmd::run(config.as_deref(), json, command),
         Command::Doctor { config, json, root } => doctor::run(config.as_deref(), json, root),
-        Command::RtTest { seconds, rate, config, rt_priority, cpu, no_rt, json } => load_config(config.as_deref(), true).and_then(|cfg| {
-            let rt = rt::RtSetup { fifo_priority: (!no_rt).then_some(rt_priority), cpu, lock_memory: !no_rt };
-            rt_test::run(&rt_test::RtTestOptions { seconds, rate_hz: rate.unwrap_or(cfg.control.loop_rate_hz), rt, json }).map(|t| (t, true))
-        }),
+        Command::RtTest { seconds, rate, config, rt, json } => load_config(config.as_deref(), true)
+            .and_then(|cfg| rt_test::run(&rt_test::RtTestOptions { seconds, rate_hz: rate.unwrap_or(cfg.control.loop_rate_hz), rt: rt.setup(), json }).map(|t| (t, true))),
         Command::Servos { config, command } => servos_cmd::run(config.as_deref(), command),
         Command::Sim { config, command } => sim_cmd::run(config.as_deref(), command).map(|t| (t, true)),
         Command::Log { command: Some(command), .. } => telemetry::run_log(command),
@@ -329,7 +333,7 @@ fn main() -> ExitCode {
         Command::Replay { file, json } => telemetry::run_replay(&file, json),
         Command::Gamepad { command: GamepadCommand::List { config } } => load_config(config.as_deref(), true).map(|c| (gamepad::list(&c.gamepad), true)),
         Command::Gamepad { command: GamepadCommand::Check { file, config, json } } => load_config(config.as_deref(), true).and_then(|c| gamepad::check_recording(&c, &file, json)).map(|t| (t, true)),
-        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, pi3hat, rate, rt_priority, cpu, no_rt, scenario, summary_json, quiet, log, log_opts, pad, ipc } => {
+        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, pi3hat, rate, rt, scenario, summary_json, quiet, log, log_opts, pad, ipc } => {
             if lockstep {
                 run_cmd::run(run_cmd::RunOptions { config, scenario, lockstep, summary_json, quiet, log, log_options: log_opts.options(), gamepad: pad.source() }).map(|t| (t, true))
             } else {
@@ -339,8 +343,8 @@ fn main() -> ExitCode {
                     (_, _, true) => rt_run::Link::Pi3hat,
                     _ => rt_run::Link::Sim,
                 };
-                let rt = rt::RtSetup { fifo_priority: (!no_rt).then_some(rt_priority), cpu, lock_memory: !no_rt };
-                rt_run::run(rt_run::RtOptions { config, scenario, summary_json, quiet, link, rate_hz: rate, rt, ipc, log, log_options: log_opts.options(), gamepad: pad.source() }).map(|t| (t, true))
+                rt_run::run(rt_run::RtOptions { config, scenario, summary_json, quiet, link, rate_hz: rate, rt: rt.setup(), ipc, log, log_options: log_opts.options(), gamepad: pad.source() })
+                    .map(|t| (t, true))
             }
         }
     };
