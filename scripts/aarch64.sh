@@ -60,7 +60,8 @@ do = "walk"
 gait = "trot"
 velocity = [0.3, 0.0, 0.0]
 TOML
-[ -x target/debug/quadd ] || cargo build -p quadd
+# (the default build: the robot's build without the simulator may have been the last one made)
+cargo build -q -p quadd
 target/debug/quadd run --sim --lockstep --quiet --scenario "$d/s.toml" --summary-json "$d/x86.json" > /dev/null
 "${qemu[@]}" $bin run --sim --lockstep --quiet --scenario "$d/s.toml" --summary-json "$d/arm.json" > /dev/null
 python3 - "$d/x86.json" "$d/arm.json" << 'PY'

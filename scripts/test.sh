@@ -29,6 +29,8 @@ fi
 
 cargo test --workspace --features quadd/live
 status=$?
+# the robot's build, without the simulator (quad-sim, rapier): what it refuses and what it keeps
+cargo test -p quadd --no-default-features --test robot_build || status=1
 
 if [ -s "$skips" ]; then
   echo

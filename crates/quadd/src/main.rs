@@ -1,6 +1,12 @@
-//! `quadd`: the QUAD V2 daemon: `quadd run` (the controller on the simulated
-//! robot; the real-time loop and the hardware buses come next), the engineers'
-//! model tool (`quadd model …`), the bus planner and the simulator's server.
+//! `quadd`: the QUAD V2 daemon: `quadd run` (the controller on its real-time
+//! loop, over the pi3hat, SocketCAN, fdcanusbs or the simulated robot), its
+//! telemetry, logs and replay, the bring-up tools (`doctor`, `rt-test`,
+//! `servos`), the engineers' model tool (`quadd model …`), the bus planner and
+//! the simulator's server.
+//!
+//! The simulator (quad-sim, and rapier with it) is the cargo feature `sim`, on
+//! by default; a robot build can leave it out (`--no-default-features`): then
+//! `run` needs a hardware transport and `sim`, `--lockstep` and `--sim` are refused.
 //!
 //! Owns: the command line, loading configuration and model together, printing.
 //! Must not know: the math (quad-kin, quad-dyn) beyond calling it.
@@ -14,18 +20,22 @@ use clap::{Parser, Subcommand};
 mod bus_cmd;
 mod doctor;
 mod gamepad;
+#[cfg(feature = "sim")]
 mod inbox;
 mod ipc;
 #[cfg(feature = "live")]
 mod live;
 mod model_cmd;
+mod narrate;
 mod report;
 mod rt;
 mod rt_run;
 mod rt_test;
+#[cfg(feature = "sim")]
 mod run_cmd;
 mod scenario;
 mod servos_cmd;
+#[cfg(feature = "sim")]
 mod sim_cmd;
 mod telemetry;
 
@@ -50,6 +60,7 @@ enum Command {
         command: model_cmd::ModelCommand,
     },
     /// The simulated robot.
+    #[cfg(feature = "sim")]
     Sim {
         /// Robot configuration.
         #[arg(long, global = true)]
@@ -257,6 +268,10 @@ impl LogOpts {
     }
 }
 
+/// What a build without the simulator says when asked for it.
+#[cfg(not(feature = "sim"))]
+pub(crate) const NO_SIM: &str = "this quadd was built without the simulator (cargo feature `sim`, on by default): name the robot's transport (--pi3hat, --socketcan IFACES or --fdcanusb DEVICES), or build with the default features for `--lockstep`, `--sim` and `quadd sim`";
+
 fn positive_f64(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v > 0.0 && v < 1e9 => Ok(v),
@@ -320,6 +335,7 @@ fn main() -> ExitCode {
         Command::RtTest { seconds, rate, config, rt, json } => load_config(config.as_deref(), true)
             .and_then(|cfg| rt_test::run(&rt_test::RtTestOptions { seconds, rate_hz: rate.unwrap_or(cfg.control.loop_rate_hz), rt: rt.setup(), json }).map(|t| (t, true))),
         Command::Servos { config, command } => servos_cmd::run(config.as_deref(), command),
+        #[cfg(feature = "sim")]
         Command::Sim { config, command } => sim_cmd::run(config.as_deref(), command).map(|t| (t, true)),
         Command::Log { command: Some(command), .. } => telemetry::run_log(command),
         Command::Log { command: None, out, live, duration, wait, log_opts, ipc } if out.is_some() || live.is_some() => {
@@ -333,8 +349,13 @@ fn main() -> ExitCode {
         Command::Replay { file, json } => telemetry::run_replay(&file, json),
         Command::Gamepad { command: GamepadCommand::List { config } } => load_config(config.as_deref(), true).map(|c| (gamepad::list(&c.gamepad), true)),
         Command::Gamepad { command: GamepadCommand::Check { file, config, json } } => load_config(config.as_deref(), true).and_then(|c| gamepad::check_recording(&c, &file, json)).map(|t| (t, true)),
+        #[cfg(not(feature = "sim"))]
+        Command::Run { sim, lockstep, .. } if sim || lockstep => Err(NO_SIM.into()),
         Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, pi3hat, rate, rt, scenario, summary_json, quiet, log, log_opts, pad, ipc } => {
             if lockstep {
+                #[cfg(not(feature = "sim"))]
+                unreachable!("refused above");
+                #[cfg(feature = "sim")]
                 run_cmd::run(run_cmd::RunOptions { config, scenario, lockstep, summary_json, quiet, log, log_options: log_opts.options(), gamepad: pad.source() }).map(|t| (t, true))
             } else {
                 let link = match (socketcan, fdcanusb, pi3hat) {

@@ -17,22 +17,25 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
 use crossbeam_queue::ArrayQueue;
-use nalgebra::Vector3;
 use quad_can::fdcanusb::FdcanusbTransport;
 use quad_can::pi3hat::{Pi3hatConfig, Pi3hatTransport, Spidev};
 use quad_can::socketcan::SocketCanTransport;
 use quad_can::{CommandLimits, JointUnits, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport};
-use quad_config::{RobotConfig, SERVOS};
+use quad_config::SERVOS;
 use quad_control::{ControlParams, Controller, CycleInput, CycleRecord, DiagAck, ImuInput, OperatorCommand, Request, ServoInput, State};
-use quad_sim::imu::ImuSample;
-use quad_sim::serve::{Pty, serve_buses};
-use quad_sim::servo::codes;
-use quad_sim::world::RobotState;
-use serde_json::json;
+#[cfg(feature = "sim")]
+use quad_sim::{
+    serve::{Pty, serve_buses},
+    servo::codes,
+    world::RobotState,
+};
+use serde_json::{Value, json};
 
+use crate::narrate::{DIAG_TIMEOUT_NS, Narrator, say};
 use crate::rt::{Deadlines, LoopStats, RtSetup, now_ns, prepare_thread};
-use crate::run_cmd::{BROWNOUT_V, DIAG_TIMEOUT_NS, FallWatch, Ground, Narrator, Segment, build_sim, say};
-use crate::scenario::{Action, Scenario, ServoFaultKind};
+#[cfg(feature = "sim")]
+use crate::run_cmd::{BROWNOUT_V, FallWatch, Ground, Segment, build_sim};
+use crate::scenario::{Action, Entry, Scenario, ServoFaultKind};
 
 /// How the loop reaches the servos.
 #[derive(Debug, Clone)]
@@ -99,6 +102,7 @@ pub struct RtOptions {
 
 /// What the simulator's thread is asked to do.
 #[derive(Debug, Clone, Copy)]
+#[cfg_attr(not(feature = "sim"), allow(dead_code))]
 enum SimEvent {
     Push { force: [f64; 3], seconds: f64 },
     Fault { can_id: u8, kind: ServoFaultKind },
@@ -124,9 +128,10 @@ struct Mailboxes {
     frames: Option<Arc<ArrayQueue<quad_telemetry::CycleFrame>>>,
     /// Cycle records for the printer and the scorer (the oldest go when full).
     records: ArrayQueue<CycleRecord>,
-    /// The IMU's latest sample.
-    imu: ArrayQueue<ImuSample>,
+    /// The simulated IMU's latest sample.
+    imu: ArrayQueue<ImuInput>,
     /// The simulator's truth, sampled, with CLOCK_MONOTONIC time.
+    #[cfg(feature = "sim")]
     truth: ArrayQueue<(u64, RobotState)>,
     sim_events: ArrayQueue<SimEvent>,
     /// The loop is to end (after a final stop to every servo).
@@ -136,6 +141,7 @@ struct Mailboxes {
 }
 
 /// How often the simulator's thread samples the truth for the scorer, ns.
+#[cfg(feature = "sim")]
 const TRUTH_EVERY_NS: u64 = 5_000_000;
 /// Share of a period the bus may take collecting replies (the rest is the cycle function's).
 const BUS_SHARE: f64 = 0.8;
@@ -212,6 +218,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         frames: frames.clone(),
         records: ArrayQueue::new(8192),
         imu: ArrayQueue::new(1),
+        #[cfg(feature = "sim")]
         truth: ArrayQueue::new(8192),
         sim_events: ArrayQueue::new(64),
         quit: AtomicBool::new(false),
@@ -224,8 +231,12 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     }
 
     // the simulator in its own thread, behind one pty per bus
-    let mut sim_thread = None;
+    #[cfg_attr(not(feature = "sim"), allow(unused_mut))]
+    let mut sim_thread: Option<std::thread::JoinHandle<Result<(), String>>> = None;
     let link_paths: Vec<(u8, String)> = match &opts.link {
+        #[cfg(not(feature = "sim"))]
+        Link::Sim => return Err(crate::NO_SIM.into()),
+        #[cfg(feature = "sim")]
         Link::Sim => {
             let (tx, rx) = std::sync::mpsc::channel::<Result<Vec<(u8, String)>, String>>();
             let (cfg2, params2, model2, world, buses2, mb2) = (cfg.clone(), params.clone(), model.clone(), scenario.world.clone(), buses.clone(), mb.clone());
@@ -270,8 +281,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         }
         return Err(e);
     }
-    let ground = Ground::tilted(scenario.world.slope_deg.unwrap_or(0.0).to_radians());
     let stand_height = params.stand.height_m;
+    let mut score = Score::new(&scenario.world, stand_height);
     let max_velocity = params.bounds.iter().map(|b| b.velocity_rad_s).fold(0.0, f64::max);
     let limits = CommandLimits { max_torque_nm: cfg.servo.max_torque_nm, max_velocity_rad_s: max_velocity, max_watchdog_timeout_s: cfg.servo.watchdog_timeout_s };
     let specs: Vec<ServoSpec> = map.entries().iter().map(|e| ServoSpec { address: ServoAddress { bus: e.bus, id: e.can_id }, units: JointUnits::new(e.direction) }).collect();
@@ -360,13 +371,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
                 }
                 Link::Sim => {
                     let t = FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string())?;
-                    let imu = |_: &mut FdcanusbTransport| {
-                        mb_rt.imu.pop().map(|s| {
-                            let q = s.attitude.quaternion();
-                            ImuInput { valid: true, attitude_wxyz: [q.w, q.i, q.j, q.k], rate_rad_s: s.rate_rad_s.into(), accel_mps2: s.accel_mps2.into() }
-                        })
-                    };
-                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub, imu)
+                    rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub, |_| mb_rt.imu.pop())
                 }
                 Link::Fdcanusb(_) => {
                     let t = FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string())?;
@@ -384,11 +389,8 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let secs = |t: u64| t.saturating_sub(t0) as f64 * 1e-9;
     let mut op = OperatorCommand::default();
     let mut next_entry = 0;
-    let mut segments: Vec<Segment> = Vec::new();
     let mut narrator = Narrator::new(opts.quiet);
-    let mut fall = FallWatch::default();
     let mut last_rec: Option<CycleRecord> = None;
-    let mut last_truth: Option<RobotState> = None;
     let mut signal_at: Option<f64> = None;
     // ending (a signal, or the scenario's end): the time it began, and whether the sit-down was asked
     let mut ending: Option<(f64, bool)> = None;
@@ -442,9 +444,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         while ending.is_none() && next_entry < scenario.entries.len() && scenario.entries[next_entry].t <= t {
             let e = scenario.entries[next_entry];
             let t1 = scenario.entries.get(next_entry + 1).map_or(duration, |n| n.t);
-            if let Some(truth) = &last_truth {
-                segments.push(Segment::new(e.t, t1, e.to_json(), truth, &ground, last_rec.as_ref()));
-            }
+            score.entry(&e, t1, last_rec.as_ref());
             match e.action {
                 Action::Operator(request) => {
                     send(&mut op, request, false);
@@ -462,16 +462,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             }
             next_entry += 1;
         }
-        while let Some(truth) = mb.truth.pop() {
-            let (tt, s) = truth;
-            if let (Some(seg), Some(rec)) = (segments.last_mut(), &last_rec) {
-                seg.observe(&model, &s, &ground, rec);
-            }
-            if let Some(r) = &last_rec {
-                fall.observe(secs(tt), r.state, &s, &ground, stand_height, opts.quiet);
-            }
-            last_truth = Some(s);
-        }
+        score.drain(&mb, &model, last_rec.as_ref(), &secs, opts.quiet);
         if let Some(p) = pad.as_mut() {
             let view =
                 last_rec.map_or_else(|| crate::gamepad::View { state: State::Idle, target_height_m: stand_height }, |r| crate::gamepad::View { state: r.state, target_height_m: r.target_height_m });
@@ -504,7 +495,9 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         }
         while let Some(rec) = mb.records.pop() {
             pad_t0.get_or_insert(rec.time_ns);
-            narrator.record(secs(rec.time_ns), &rec, &op.request, segments.last_mut());
+            if let Some(answer) = narrator.record(secs(rec.time_ns), &rec, &op.request) {
+                score.answer(answer);
+            }
             if let Some(h) = hub.as_mut() {
                 h.on_record(&rec);
             }
@@ -547,13 +540,14 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         last_rec = Some(rec);
     }
     let rec = last_rec.ok_or("the loop ran no cycle")?;
+    let (fell, fell_at, segments) = score.summary();
     let summary = json!({
         "scenario": scenario.file.display().to_string(),
         "seconds": secs(now_ns()),
         "final_state": rec.state.name(),
         "homed": rec.homed,
-        "fell": fall.fell,
-        "fell_at": fall.fell_at,
+        "fell": fell,
+        "fell_at": fell_at,
         "faults": narrator.faults,
         "transitions": narrator.transitions,
         "signalled": signal_at.is_some(),
@@ -566,7 +560,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             Ok(s) => json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes }),
             Err(e) => json!({ "error": e }),
         }),
-        "segments": segments.iter().map(Segment::to_json).collect::<Vec<_>>(),
+        "segments": segments,
     });
     if let Some(path) = &opts.summary_json {
         let text = serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?;
@@ -585,6 +579,73 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         pe.max_us(),
         stats.compute.percentile_us(0.5).unwrap_or(0.0)
     ))
+}
+
+/// The simulator's truth, sampled by its thread and scored per scenario entry:
+/// what a simulated run's summary says of the robot itself. A hardware run has no truth.
+#[cfg(feature = "sim")]
+struct Score {
+    ground: Ground,
+    stand_height_m: f64,
+    segments: Vec<Segment>,
+    fall: FallWatch,
+    last: Option<RobotState>,
+}
+
+#[cfg(feature = "sim")]
+impl Score {
+    fn new(world: &crate::scenario::World, stand_height_m: f64) -> Self {
+        Score { ground: Ground::tilted(world.slope_deg.unwrap_or(0.0).to_radians()), stand_height_m, segments: Vec::new(), fall: FallWatch::default(), last: None }
+    }
+
+    /// A scenario entry begins a segment that lasts until `t1` (from the latest truth: none before its first sample).
+    fn entry(&mut self, e: &Entry, t1: f64, last_rec: Option<&CycleRecord>) {
+        if let Some(truth) = &self.last {
+            self.segments.push(Segment::new(e.t, t1, e.to_json(), truth, &self.ground, last_rec));
+        }
+    }
+
+    /// The controller's answer to the segment's command.
+    fn answer(&mut self, text: String) {
+        if let Some(seg) = self.segments.last_mut() {
+            seg.command = Some(text);
+        }
+    }
+
+    /// Every truth sample the simulator's thread has queued.
+    fn drain(&mut self, mb: &Mailboxes, model: &quad_kin::RobotModel, last_rec: Option<&CycleRecord>, secs: &impl Fn(u64) -> f64, quiet: bool) {
+        while let Some((tt, s)) = mb.truth.pop() {
+            if let (Some(seg), Some(rec)) = (self.segments.last_mut(), last_rec) {
+                seg.observe(model, &s, &self.ground, rec);
+            }
+            if let Some(r) = last_rec {
+                self.fall.observe(secs(tt), r.state, &s, &self.ground, self.stand_height_m, quiet);
+            }
+            self.last = Some(s);
+        }
+    }
+
+    /// The summary's `fell`, `fell_at` and `segments`.
+    fn summary(&self) -> (Value, Value, Value) {
+        (json!(self.fall.fell), json!(self.fall.fell_at), Value::Array(self.segments.iter().map(Segment::to_json).collect()))
+    }
+}
+
+/// A build without the simulator runs only on hardware, which has no truth to score.
+#[cfg(not(feature = "sim"))]
+struct Score;
+
+#[cfg(not(feature = "sim"))]
+impl Score {
+    fn new(_: &crate::scenario::World, _: f64) -> Self {
+        Score
+    }
+    fn entry(&mut self, _: &Entry, _: f64, _: Option<&CycleRecord>) {}
+    fn answer(&mut self, _: String) {}
+    fn drain(&mut self, _: &Mailboxes, _: &quad_kin::RobotModel, _: Option<&CycleRecord>, _: &impl Fn(u64) -> f64, _: bool) {}
+    fn summary(&self) -> (Value, Value, Value) {
+        (Value::Null, Value::Null, Value::Array(Vec::new()))
+    }
 }
 
 /// Tells the loop to end when dropped — also when the main thread unwinds from a
@@ -719,10 +780,11 @@ fn rt_loop<T: Transport>(
     }
 }
 
+#[cfg(feature = "sim")]
 /// The simulator's thread: builds the simulated robot, serves one pty per bus,
 /// publishes the IMU and the truth, applies pushes and faults.
 fn sim_main(
-    cfg: &RobotConfig,
+    cfg: &quad_config::RobotConfig,
     params: &ControlParams,
     model: &quad_kin::RobotModel,
     world: &crate::scenario::World,
@@ -746,7 +808,8 @@ fn sim_main(
     let mut last_truth = 0u64;
     let mut hook = |sim: &mut quad_sim::sim::Sim| {
         if let Some(s) = sim.imu() {
-            mb.imu.force_push(s);
+            let q = s.attitude.quaternion();
+            mb.imu.force_push(ImuInput { valid: true, attitude_wxyz: [q.w, q.i, q.j, q.k], rate_rad_s: s.rate_rad_s.into(), accel_mps2: s.accel_mps2.into() });
         }
         let now = now_ns();
         if now.saturating_sub(last_truth) >= TRUTH_EVERY_NS {
@@ -755,7 +818,7 @@ fn sim_main(
         }
         while let Some(ev) = mb.sim_events.pop() {
             match ev {
-                SimEvent::Push { force, seconds } => sim.world.push(Vector3::from(force), seconds),
+                SimEvent::Push { force, seconds } => sim.world.push(nalgebra::Vector3::from(force), seconds),
                 SimEvent::Fault { can_id, kind } => {
                     let Some(m) = sim.mounts.iter().find(|m| m.address.id == can_id).copied() else { continue };
                     let s = sim.servo(m.address).cloned();

@@ -12,13 +12,14 @@ use nalgebra::Vector3;
 use quad_can::sim::{BusFault, Fault, SimConfig};
 use quad_can::{CommandLimits, ServoAddress, ServoCommand};
 use quad_config::{LEGS, SERVOS};
-use quad_control::{CommandResult, ControlParams, Controller, CycleInput, CycleRecord, DiagAck, ImuInput, OperatorCommand, ServoInput, State};
+use quad_control::{ControlParams, Controller, CycleInput, CycleRecord, DiagAck, ImuInput, OperatorCommand, ServoInput, State};
 use quad_kin::RobotModel;
 use quad_sim::servo::{ActuatorParams, codes};
 use quad_sim::sim::{Lockstep, Sim, mounts};
 use quad_sim::world::{RobotState, WorldSetup};
 use serde_json::{Value, json};
 
+use crate::narrate::{DIAG_TIMEOUT_NS, Narrator, say};
 use crate::scenario::{Action, Scenario, ServoFaultKind};
 
 /// Options of `quadd run`.
@@ -41,8 +42,6 @@ pub(crate) const IMU_NOISE: quad_sim::imu::ImuNoise =
 
 /// The supply a brown-out leaves a servo, V (below 6 × 3.3 V, above moteus' own cut-off).
 pub(crate) const BROWNOUT_V: f64 = 12.0;
-/// A diagnostic command's answer must come within this, ns.
-pub(crate) const DIAG_TIMEOUT_NS: u64 = 20_000_000;
 /// The simulator's gravity, m/s² (quad-sim's world).
 pub(crate) const SIM_GRAVITY_MPS2: f64 = 9.81;
 /// Tilt beyond which the robot has fallen, rad (60°).
@@ -236,53 +235,6 @@ impl Segment {
     }
 }
 
-/// Turns the controller's cycle records into what a run says as it goes (each
-/// command's answer, each transition and its reason) and what its summary lists.
-pub(crate) struct Narrator {
-    quiet: bool,
-    last_state: State,
-    last_fault: Option<quad_control::FaultCause>,
-    last_seq: u32,
-    pub(crate) transitions: Vec<Value>,
-    pub(crate) faults: Vec<Value>,
-}
-
-impl Narrator {
-    pub(crate) fn new(quiet: bool) -> Self {
-        Narrator { quiet, last_state: State::Idle, last_fault: None, last_seq: 0, transitions: Vec::new(), faults: Vec::new() }
-    }
-
-    /// One record at `t` s; `request` is the operator's latest, `segment` the current one.
-    pub(crate) fn record(&mut self, t: f64, rec: &CycleRecord, request: &quad_control::Request, segment: Option<&mut Segment>) {
-        if rec.command_seq != self.last_seq {
-            self.last_seq = rec.command_seq;
-            let text = match rec.command_result {
-                Some(CommandResult::Refused(r)) => format!("refused: {r}"),
-                _ => "accepted".to_string(),
-            };
-            say(self.quiet, t, &format!("`{}` {text}", request.name()));
-            if let Some(seg) = segment {
-                seg.command = Some(text);
-            }
-        }
-        if rec.state != self.last_state {
-            let why = match (rec.state, rec.fault) {
-                (State::Fault, Some(c)) => format!(" ({c})"),
-                _ => String::new(),
-            };
-            say(self.quiet, t, &format!("{} → {}{why}", self.last_state.name(), rec.state.name()));
-            self.transitions.push(json!({ "t": t, "from": self.last_state.name(), "to": rec.state.name() }));
-            self.last_state = rec.state;
-        }
-        if rec.fault != self.last_fault {
-            if let Some(c) = rec.fault {
-                self.faults.push(json!({ "t": t, "kind": c.kind(), "cause": c.to_string() }));
-            }
-            self.last_fault = rec.fault;
-        }
-    }
-}
-
 /// Whether the robot fell (simulator truth): from the first time the controller
 /// stands until a sit-down begins, the chassis below half the stand height or
 /// tilted beyond 60° from the ground.
@@ -352,14 +304,6 @@ pub(crate) fn build_sim(cfg: &quad_config::RobotConfig, params: &ControlParams, 
     }
     sim.set_frame_bounds(&params.bounds);
     (sim, net)
-}
-
-pub(crate) fn say(quiet: bool, t: f64, what: &str) {
-    if !quiet {
-        use std::io::Write as _;
-        // a closed stdout (the reader of a pipe gone) must not panic the operator's thread
-        let _ = writeln!(std::io::stdout(), "t = {t:7.3} s  {what}");
-    }
 }
 
 /// Runs `quadd run` with the simulator; returns the final line to print.
@@ -551,7 +495,11 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
 
         // what the controller did, as it happens
         let t_rec = rec.time_ns as f64 * 1e-9;
-        narrator.record(t_rec, &rec, &op.request, segments.last_mut());
+        if let Some(answer) = narrator.record(t_rec, &rec, &op.request)
+            && let Some(seg) = segments.last_mut()
+        {
+            seg.command = Some(answer);
+        }
         // truth, for the score only
         let truth = ls.sim.state();
         fall.observe(t_rec, rec.state, &truth, &ground, stand_height, opts.quiet);

@@ -70,6 +70,7 @@ pub struct Hole {
 
 impl World {
     /// The blocks and holes as the simulator takes them.
+    #[cfg(feature = "sim")]
     pub fn terrain(&self) -> [Option<quad_sim::world::Patch>; quad_sim::world::MAX_PATCHES] {
         let mut t = [None; quad_sim::world::MAX_PATCHES];
         let patches = self.blocks.iter().map(|b| (b.center, b.size, b.height)).chain(self.holes.iter().map(|h| (h.center, h.size, -h.depth)));
@@ -144,6 +145,7 @@ pub struct Entry {
 
 impl Entry {
     /// The entry as the summary shows it.
+    #[cfg_attr(not(feature = "sim"), allow(dead_code))]
     pub fn to_json(self) -> serde_json::Value {
         use serde_json::json;
         match self.action {
@@ -217,8 +219,10 @@ impl Scenario {
         check("friction", w.friction, 0.01, 2.0, "")?;
         check("payload_kg", w.payload_kg, 0.0, 15.0, "kg")?;
         check("slope_deg", w.slope_deg, -20.0, 20.0, "deg")?;
-        let n = w.blocks.len() + w.holes.len();
-        if n > quad_sim::world::MAX_PATCHES {
+        // (the simulator's limit; a build without it runs no world)
+        #[cfg(feature = "sim")]
+        if w.blocks.len() + w.holes.len() > quad_sim::world::MAX_PATCHES {
+            let n = w.blocks.len() + w.holes.len();
             return Err(format!("{f}: keys `world.blocks` and `world.holes`: {n} patches, at most {} in all", quad_sim::world::MAX_PATCHES));
         }
         let patches = w
@@ -374,13 +378,16 @@ mod tests {
         .unwrap();
         assert_eq!(s.entries.len(), 6);
         assert_eq!(s.world.friction, Some(0.5));
-        let t = parse("duration = 5.0\n[world]\nblocks = [{ center = [0.5, 0.0], size = [0.4, 1.0], height = 0.03 }]\nholes = [{ center = [0.8, 0.2], size = [0.15, 0.15], depth = 0.03 }]\n")
-            .unwrap()
-            .world
-            .terrain();
-        assert_eq!(t[0].map(|p| p.height_m), Some(0.03));
-        assert_eq!(t[1].map(|p| (p.center, p.height_m)), Some(([0.8, 0.2], -0.03)));
-        assert!(t[2].is_none());
+        #[cfg(feature = "sim")]
+        {
+            let t = parse("duration = 5.0\n[world]\nblocks = [{ center = [0.5, 0.0], size = [0.4, 1.0], height = 0.03 }]\nholes = [{ center = [0.8, 0.2], size = [0.15, 0.15], depth = 0.03 }]\n")
+                .unwrap()
+                .world
+                .terrain();
+            assert_eq!(t[0].map(|p| p.height_m), Some(0.03));
+            assert_eq!(t[1].map(|p| (p.center, p.height_m)), Some(([0.8, 0.2], -0.03)));
+            assert!(t[2].is_none());
+        }
         assert_eq!(s.entries[1].action, Action::Operator(Request::Posture(PostureRequest { height_m: Some(0.28), ..Default::default() })));
         assert_eq!(s.entries[4].action, Action::BusError { bus: 2, persistent: true });
     }

@@ -35,6 +35,7 @@ pub fn log_meta(cfg: &RobotConfig, params: &ControlParams, rate_hz: f64, source:
 /// How frames reach the logger thread.
 pub enum Feed {
     /// Lockstep: the loop blocks when the logger is behind, so the log holds every cycle.
+    #[cfg_attr(not(feature = "sim"), allow(dead_code))]
     Blocking(std::sync::mpsc::Receiver<CycleFrame>),
     /// Real time: the loop never waits; a full queue drops its oldest frame and
     /// the log counts the gap from the cycle numbers.

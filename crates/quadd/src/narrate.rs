@@ -1,0 +1,64 @@
+//! What a run says as it goes (each command's answer, each transition and its
+//! reason) and what its summary lists of them: for simulated and hardware runs alike.
+
+use quad_control::{CommandResult, CycleRecord, State};
+use serde_json::{Value, json};
+
+/// A diagnostic command's answer must come within this, ns.
+pub(crate) const DIAG_TIMEOUT_NS: u64 = 20_000_000;
+
+/// Turns the controller's cycle records into what a run says as it goes (each
+/// command's answer, each transition and its reason) and what its summary lists.
+pub(crate) struct Narrator {
+    quiet: bool,
+    last_state: State,
+    last_fault: Option<quad_control::FaultCause>,
+    last_seq: u32,
+    pub(crate) transitions: Vec<Value>,
+    pub(crate) faults: Vec<Value>,
+}
+
+impl Narrator {
+    pub(crate) fn new(quiet: bool) -> Self {
+        Narrator { quiet, last_state: State::Idle, last_fault: None, last_seq: 0, transitions: Vec::new(), faults: Vec::new() }
+    }
+
+    /// One record at `t` s; `request` is the operator's latest. Returns the
+    /// answer to a command the record is the first to carry ("accepted", "refused: …").
+    pub(crate) fn record(&mut self, t: f64, rec: &CycleRecord, request: &quad_control::Request) -> Option<String> {
+        let mut answer = None;
+        if rec.command_seq != self.last_seq {
+            self.last_seq = rec.command_seq;
+            let text = match rec.command_result {
+                Some(CommandResult::Refused(r)) => format!("refused: {r}"),
+                _ => "accepted".to_string(),
+            };
+            say(self.quiet, t, &format!("`{}` {text}", request.name()));
+            answer = Some(text);
+        }
+        if rec.state != self.last_state {
+            let why = match (rec.state, rec.fault) {
+                (State::Fault, Some(c)) => format!(" ({c})"),
+                _ => String::new(),
+            };
+            say(self.quiet, t, &format!("{} → {}{why}", self.last_state.name(), rec.state.name()));
+            self.transitions.push(json!({ "t": t, "from": self.last_state.name(), "to": rec.state.name() }));
+            self.last_state = rec.state;
+        }
+        if rec.fault != self.last_fault {
+            if let Some(c) = rec.fault {
+                self.faults.push(json!({ "t": t, "kind": c.kind(), "cause": c.to_string() }));
+            }
+            self.last_fault = rec.fault;
+        }
+        answer
+    }
+}
+
+pub(crate) fn say(quiet: bool, t: f64, what: &str) {
+    if !quiet {
+        use std::io::Write as _;
+        // a closed stdout (the reader of a pipe gone) must not panic the operator's thread
+        let _ = writeln!(std::io::stdout(), "t = {t:7.3} s  {what}");
+    }
+}
