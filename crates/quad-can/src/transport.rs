@@ -40,6 +40,22 @@ pub trait Transport {
     fn receive(&mut self, deadline: Nanos) -> Result<Option<CanFdFrame>, TransportError>;
 }
 
+/// A transport chosen at run time (the tools' `--socketcan`, `--fdcanusb`, `--pi3hat`).
+impl<T: Transport + ?Sized> Transport for Box<T> {
+    fn buses(&self) -> &[u8] {
+        (**self).buses()
+    }
+    fn now(&self) -> Nanos {
+        (**self).now()
+    }
+    fn send(&mut self, frame: &CanFdFrame) -> Result<(), TransportError> {
+        (**self).send(frame)
+    }
+    fn receive(&mut self, deadline: Nanos) -> Result<Option<CanFdFrame>, TransportError> {
+        (**self).receive(deadline)
+    }
+}
+
 /// The bus a frame is for (its `channel`), or an error naming the frame.
 pub fn bus_of(frame: &CanFdFrame) -> Result<u8, TransportError> {
     frame.channel.map(|c| c as u8).ok_or(TransportError::NoSuchBus { bus: 0 })

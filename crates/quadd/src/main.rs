@@ -23,6 +23,7 @@ mod gamepad;
 #[cfg(feature = "sim")]
 mod inbox;
 mod ipc;
+mod jog;
 #[cfg(feature = "live")]
 mod live;
 mod model_cmd;

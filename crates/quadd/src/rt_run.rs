@@ -51,7 +51,7 @@ pub enum Link {
 }
 
 /// The pi3hat over spidev, set up for the map's buses and its IMU.
-fn open_pi3hat(buses: &[u8]) -> Result<Pi3hatTransport<Spidev>, String> {
+pub(crate) fn open_pi3hat(buses: &[u8]) -> Result<Pi3hatTransport<Spidev>, String> {
     let spi = Spidev::open(buses, true).map_err(|e| e.to_string())?;
     Pi3hatTransport::new(spi, &Pi3hatConfig::fd(buses)).map_err(|e| e.to_string())
 }

@@ -1,8 +1,8 @@
 //! `quadd servos provision`: the configuration's `conf set` lines written to
 //! every servo over the diagnostic channel, read back with `conf get`, and
-//! stored with `conf write`; and the check `quadd run` makes before it moves
+//! stored with `conf write`; the check `quadd run` makes before it moves
 //! anything: every servo's configuration as the file says, or a refusal that
-//! names the servo and the key.
+//! names the servo and the key; and `quadd servos jog` (jog.rs), bring-up on the stand.
 
 use std::path::{Path, PathBuf};
 
@@ -13,6 +13,53 @@ use quad_can::socketcan::SocketCanTransport;
 use quad_can::{ServoAddress, Transport};
 use quad_config::RobotConfig;
 
+/// How a servo tool reaches the servos: exactly one of these.
+#[derive(clap::Args, Debug, Clone)]
+#[group(required = true, multiple = false)]
+pub struct LinkArgs {
+    /// SocketCAN interfaces, one per bus in bus order.
+    #[arg(long, value_delimiter = ',')]
+    socketcan: Option<Vec<String>>,
+    /// fdcanusb devices, one per bus in bus order.
+    #[arg(long, value_delimiter = ',')]
+    fdcanusb: Option<Vec<PathBuf>>,
+    /// The robot's pi3hat (its buses JC1–JC4 over spidev). Not yet run on hardware.
+    #[arg(long)]
+    pi3hat: bool,
+}
+
+impl LinkArgs {
+    /// Opens the chosen transport for the map's buses.
+    pub fn open(&self, cfg: &RobotConfig) -> Result<Box<dyn Transport>, String> {
+        let buses = cfg.servo_map().buses();
+        let pair = |devices: Vec<String>, flag: &str| -> Result<Vec<(u8, String)>, String> {
+            if devices.len() != buses.len() || devices.iter().any(|d| d.is_empty()) {
+                return Err(format!("{flag}: the servo map has buses {buses:?}; give one device per bus, in that order"));
+            }
+            Ok(buses.iter().copied().zip(devices).collect())
+        };
+        match (&self.socketcan, &self.fdcanusb, self.pi3hat) {
+            (Some(i), _, _) => {
+                let p = pair(i.clone(), "--socketcan")?;
+                let refs: Vec<(u8, &str)> = p.iter().map(|(b, d)| (*b, d.as_str())).collect();
+                Ok(Box::new(SocketCanTransport::open(&refs).map_err(|e| e.to_string())?))
+            }
+            (_, Some(f), _) => {
+                let p = pair(f.iter().map(|d| d.display().to_string()).collect(), "--fdcanusb")?;
+                let refs: Vec<(u8, &str)> = p.iter().map(|(b, d)| (*b, d.as_str())).collect();
+                Ok(Box::new(FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string())?))
+            }
+            (_, _, true) => {
+                if let Some(b) = buses.iter().find(|&&b| !(1..=4).contains(&b)) {
+                    return Err(format!("--pi3hat: the servo map puts servos on bus {b}; the pi3hat's CAN-FD buses for moteus are JC1–JC4 (1–4)"));
+                }
+                Ok(Box::new(crate::rt_run::open_pi3hat(&buses)?))
+            }
+            _ => Err("name the servos' transport: --socketcan, --fdcanusb or --pi3hat".into()),
+        }
+    }
+}
+
 #[derive(Subcommand)]
 pub enum ServosCommand {
     /// Write the configuration's `conf set` lines to every servo, read them back, `conf write`.
@@ -20,12 +67,33 @@ pub enum ServosCommand {
         /// Only read every servo's values and say which differ; change nothing.
         #[arg(long)]
         dry_run: bool,
-        /// SocketCAN interfaces, one per bus in bus order.
-        #[arg(long, value_delimiter = ',', conflicts_with = "fdcanusb", required_unless_present = "fdcanusb")]
-        socketcan: Option<Vec<String>>,
-        /// fdcanusb devices, one per bus in bus order.
-        #[arg(long, value_delimiter = ',')]
-        fdcanusb: Option<Vec<PathBuf>>,
+        #[command(flatten)]
+        link: LinkArgs,
+    },
+    /// Bring-up on the stand: move one joint a little, slowly, at reduced torque, and
+    /// back; its zero and direction checked against the configuration (see the README's
+    /// first-motion checklist). Fails on a wrong direction or a move not made.
+    Jog {
+        /// The servo's CAN id (from the configuration's servo map).
+        #[arg(long)]
+        servo: u8,
+        /// How far, rad (the sign is chosen to stay inside the joint's range).
+        #[arg(long, default_value_t = 0.15, allow_hyphen_values = true)]
+        rad: f64,
+        /// The most torque the servo may use, N·m.
+        #[arg(long, default_value_t = 4.0, allow_hyphen_values = true)]
+        max_torque: f64,
+        /// How long the jogged pose is held, s.
+        #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
+        hold: f64,
+        /// Move nothing: the robot lies in its resting pose, as it powers up; check the
+        /// servo's leg's readings against that pose (zero and sign, up to whole rotor turns).
+        #[arg(long)]
+        at_rest: bool,
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        link: LinkArgs,
     },
 }
 
@@ -105,27 +173,15 @@ fn provision<T: Transport>(t: &mut T, cfg: &RobotConfig, dry_run: bool) -> Resul
 }
 
 pub fn run(config: Option<&Path>, cmd: ServosCommand) -> Result<(String, bool), String> {
-    let ServosCommand::Provision { dry_run, socketcan, fdcanusb } = cmd;
     // real servos: the configuration on disk, never the built-in copy
     let cfg = crate::load_config(config, false)?;
-    let buses = cfg.servo_map().buses();
-    let pair = |devices: Vec<String>, flag: &str| -> Result<Vec<(u8, String)>, String> {
-        if devices.len() != buses.len() {
-            return Err(format!("{flag}: the servo map has buses {buses:?}; give one device per bus, in that order"));
+    match cmd {
+        ServosCommand::Provision { dry_run, link } => provision(&mut link.open(&cfg)?, &cfg, dry_run),
+        ServosCommand::Jog { servo, rad, max_torque, hold, at_rest, json, link } => {
+            let opts = crate::jog::JogOptions { can_id: servo, distance_rad: rad, max_torque_nm: max_torque, hold_s: hold, at_rest };
+            // (the options are checked before any device is opened)
+            crate::jog::check(&cfg, &opts)?;
+            crate::jog::jog(link.open(&cfg)?, &cfg, opts, json)
         }
-        Ok(buses.iter().copied().zip(devices).collect())
-    };
-    match (socketcan, fdcanusb) {
-        (Some(i), _) => {
-            let p = pair(i, "--socketcan")?;
-            let refs: Vec<(u8, &str)> = p.iter().map(|(b, d)| (*b, d.as_str())).collect();
-            provision(&mut SocketCanTransport::open(&refs).map_err(|e| e.to_string())?, &cfg, dry_run)
-        }
-        (_, Some(f)) => {
-            let p = pair(f.iter().map(|d| d.display().to_string()).collect(), "--fdcanusb")?;
-            let refs: Vec<(u8, &str)> = p.iter().map(|(b, d)| (*b, d.as_str())).collect();
-            provision(&mut FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string())?, &cfg, dry_run)
-        }
-        _ => Err("name the servos' transport: --socketcan or --fdcanusb".into()),
     }
 }
