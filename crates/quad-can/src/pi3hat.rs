@@ -396,6 +396,14 @@ impl Pi3hatConfig {
     pub fn fd(buses: &[u8]) -> Pi3hatConfig {
         Pi3hatConfig { buses: buses.iter().map(|&b| (b, CanConfig::FD_1M_5M)).collect(), imu: Some(ImuConfig { rate_hz: 1000, ..ImuConfig::DEFAULT }) }
     }
+
+    /// The same with the board mounted at roll, pitch, yaw (degrees) in the robot.
+    pub fn mounted(mut self, [roll, pitch, yaw]: [f64; 3]) -> Pi3hatConfig {
+        if let Some(i) = self.imu.as_mut() {
+            (i.roll_deg, i.pitch_deg, i.yaw_deg) = (roll as f32, pitch as f32, yaw as f32);
+        }
+        self
+    }
 }
 
 /// Counters of what the transport saw.

@@ -64,6 +64,9 @@ fn the_transport_configures_the_board_and_reads_the_configuration_back() {
     assert_eq!(t.buses(), &[1, 5]);
     assert_eq!(t.spi().can_config(5), Some(CanConfig::FD_1M_5M));
     assert_eq!(t.spi().imu_config(), ImuConfig { rate_hz: 1000, ..ImuConfig::DEFAULT });
+    // the configuration's mounting reaches the board's register
+    let t = Pi3hatTransport::new(board(), &Pi3hatConfig::fd(&[1]).mounted([180.0, 0.0, -90.0])).unwrap();
+    assert_eq!(t.spi().imu_config(), ImuConfig { roll_deg: 180.0, pitch_deg: 0.0, yaw_deg: -90.0, rate_hz: 1000 });
 
     // a board that does not take the configuration: the error names the bus and both values
     let mut b = board();

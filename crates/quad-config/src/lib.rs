@@ -155,6 +155,18 @@ struct RawConfig {
     poses: Poses,
     teleop: Teleop,
     gamepad: Gamepad,
+    #[serde(default)]
+    imu: Imu,
+}
+
+/// The attitude IMU (the pi3hat's).
+#[derive(Debug, Clone, Copy, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Imu {
+    /// How the board is mounted in the robot: roll, pitch, yaw, degrees, as the
+    /// pi3hat's IMU configuration register takes them (its firmware turns its
+    /// output into the robot's axes by them). [0, 0, 0]: the board's axes are the robot's.
+    pub mounting_deg: [f64; 3],
 }
 
 /// Loop timing and environment.
@@ -449,6 +461,7 @@ pub struct RobotConfig {
     pub poses: Poses,
     pub teleop: Teleop,
     pub gamepad: Gamepad,
+    pub imu: Imu,
     /// The URDF's text when this is the built-in copy.
     pub built_in_urdf: Option<&'static str>,
     /// The configuration's own text, as read (logs store it, so that a log says what ran).
@@ -496,6 +509,9 @@ impl RobotConfig {
             return Err(invalid("control.loop_rate_hz", format!("{} Hz is beyond what any CAN-FD bus carries", raw.control.loop_rate_hz)));
         }
         positive("control.gravity_mps2", raw.control.gravity_mps2)?;
+        if let Some(v) = raw.imu.mounting_deg.iter().find(|v| !(v.is_finite() && v.abs() <= 360.0)) {
+            return Err(invalid("imu.mounting_deg", format!("{v} is not an angle in [-360, 360] degrees")));
+        }
         positive("servo.max_torque_nm", raw.servo.max_torque_nm)?;
         positive("servo.watchdog_timeout_s", raw.servo.watchdog_timeout_s)?;
         // a daemon that dies (kill -9) must leave the servos damping within this
@@ -703,6 +719,7 @@ impl RobotConfig {
             text: text.to_string(),
             teleop: raw.teleop,
             gamepad: raw.gamepad,
+            imu: raw.imu,
         })
     }
 
@@ -977,6 +994,8 @@ mod tests {
         assert!(e.contains("safety.min_cell_v"), "{e}");
         let e = err_of(|t| t.replace("missed_replies = 3", "missed_replies = 0"));
         assert!(e.contains("safety.missed_replies"), "{e}");
+        let e = err_of(|t| t.replace("mounting_deg = [0.0, 0.0, 0.0]", "mounting_deg = [0.0, inf, 0.0]"));
+        assert!(e.contains("imu.mounting_deg") && e.contains("inf"), "{e}");
     }
 
     #[test]

@@ -50,10 +50,10 @@ pub enum Link {
     Pi3hat,
 }
 
-/// The pi3hat over spidev, set up for the map's buses and its IMU.
-pub(crate) fn open_pi3hat(buses: &[u8]) -> Result<Pi3hatTransport<Spidev>, String> {
+/// The pi3hat over spidev, set up for the map's buses and its IMU (mounted as `[imu]` says).
+pub(crate) fn open_pi3hat(buses: &[u8], imu: &quad_config::Imu) -> Result<Pi3hatTransport<Spidev>, String> {
     let spi = Spidev::open(buses, true).map_err(|e| e.to_string())?;
-    Pi3hatTransport::new(spi, &Pi3hatConfig::fd(buses)).map_err(|e| e.to_string())
+    Pi3hatTransport::new(spi, &Pi3hatConfig::fd(buses).mounted(imu.mounting_deg)).map_err(|e| e.to_string())
 }
 
 /// The pi3hat's attitude sample in the controller's terms.
@@ -73,7 +73,7 @@ fn check_pi3hat_imu(t: &mut Pi3hatTransport<Spidev>, g: f64) -> Result<(), Strin
             let norm = (x * x + y * y + z * z).sqrt();
             if !(0.8 * g..=1.2 * g).contains(&norm) || z < 0.9 * norm {
                 return Err(format!(
-                    "the pi3hat's IMU reads a specific force of [{x:.2}, {y:.2}, {z:.2}] m/s² (robot axes: +x forward, +y left, +z up); lying still and level it must be about [0, 0, {g:.2}]: is the board mounted as the configuration says, or its axis convention not what this transport assumes? Nothing was moved."
+                    "the pi3hat's IMU reads a specific force of [{x:.2}, {y:.2}, {z:.2}] m/s² (robot axes: +x forward, +y left, +z up); lying still and level it must be about [0, 0, {g:.2}]: is the board mounted as the configuration's `imu.mounting_deg` says, or its axis convention not what this transport assumes? Nothing was moved."
                 ));
             }
             return Ok(());
@@ -255,13 +255,13 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     };
     // nothing moves on a pi3hat whose IMU does not read gravity as the controller expects
     if matches!(opts.link, Link::Pi3hat) {
-        open_pi3hat(&buses).and_then(|mut t| check_pi3hat_imu(&mut t, cfg.control.gravity_mps2))?;
+        open_pi3hat(&buses, &cfg.imu).and_then(|mut t| check_pi3hat_imu(&mut t, cfg.control.gravity_mps2))?;
     }
     // nothing moves servos whose configuration differs from the file
     let refs: Vec<(u8, &str)> = link_paths.iter().map(|(b, p)| (*b, p.as_str())).collect();
     let checked = match &opts.link {
         Link::SocketCan(_) => SocketCanTransport::open(&refs).map_err(|e| e.to_string()).and_then(|mut t| crate::servos_cmd::verify(&mut t, &cfg)),
-        Link::Pi3hat => open_pi3hat(&buses).and_then(|mut t| crate::servos_cmd::verify(&mut t, &cfg)),
+        Link::Pi3hat => open_pi3hat(&buses, &cfg.imu).and_then(|mut t| crate::servos_cmd::verify(&mut t, &cfg)),
         _ => FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string()).and_then(|mut t| crate::servos_cmd::verify(&mut t, &cfg)),
     };
     let refused = match checked {
@@ -346,6 +346,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
 
     // the loop's thread
     let (mb_rt, link, rt, ipc_args) = (mb.clone(), opts.link.clone(), opts.rt, opts.ipc.clone());
+    let imu_mount = cfg.imu;
     let loop_thread = std::thread::Builder::new()
         .name("rt".into())
         .spawn(move || -> Result<LoopOutcome, String> {
@@ -366,7 +367,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
                 }
                 Link::Pi3hat => {
                     let buses: Vec<u8> = refs.iter().map(|(b, _)| *b).collect();
-                    let t = open_pi3hat(&buses)?;
+                    let t = open_pi3hat(&buses, &imu_mount)?;
                     rt_loop(ServoBus::new(t, specs, limits, QueryResolutions::default()).map_err(|e| e.to_string())?, ctrl, &mb_rt, period_ns, &mut bus_pub, pi3hat_imu)
                 }
                 Link::Sim => {

@@ -53,7 +53,7 @@ impl LinkArgs {
                 if let Some(b) = buses.iter().find(|&&b| !(1..=4).contains(&b)) {
                     return Err(format!("--pi3hat: the servo map puts servos on bus {b}; the pi3hat's CAN-FD buses for moteus are JC1–JC4 (1–4)"));
                 }
-                Ok(Box::new(crate::rt_run::open_pi3hat(&buses)?))
+                Ok(Box::new(crate::rt_run::open_pi3hat(&buses, &cfg.imu)?))
             }
             _ => Err("name the servos' transport: --socketcan, --fdcanusb or --pi3hat".into()),
         }
