@@ -95,3 +95,46 @@ if ! "${cargo[@]}" test --release --target $target -p quad-kin -p quad-dyn --lib
 fi
 echo "aarch64: quad-kin and quad-dyn tests pass under qemu-user: $(grep -c '^test result: ok' "$log") test binaries, $(grep -o '[0-9]* passed' "$log" | awk '{s += $1} END {print s}') tests"
 rm -f "$log"
+
+# The .deb for arm64 (cargo-deb, from the binary above): the binary, the configuration
+# as conffiles, the units enabled but never started by the install, the udev rule
+# applied by the postinst (crates/quadd/Cargo.toml [package.metadata.deb]).
+if ! cargo deb --version 2> /dev/null | grep -q "3.8.0"; then
+  cargo install -q --locked cargo-deb --version 3.8.0
+fi
+rm -f target/debian/quadd_*_arm64.deb
+cargo deb -q -p quadd --target $target --no-build > /dev/null
+deb=$(ls target/debian/quadd_*_arm64.deb)
+x=$(mktemp -d)
+dpkg-deb -x "$deb" "$x/root"
+dpkg-deb -e "$deb" "$x/control"
+dpkg-deb -c "$deb" | awk '{print $6}' > "$x/contents"
+glibc=$(aarch64-linux-gnu-objdump -T "$x/root/usr/bin/quadd" | grep -o 'GLIBC_[0-9.]*' | sed 's/GLIBC_//' | sort -uV | tail -1)
+python3 - "$x" "$(dpkg-deb -f "$deb" Architecture)" "$(dpkg-deb -f "$deb" Depends)" "$glibc" << 'PY'
+import re, sys
+x, arch, depends, glibc = sys.argv[1:5]
+fail = lambda m: sys.exit(f"aarch64: the .deb: {m}")
+arch == "arm64" or fail(f"architecture {arch}")
+m = re.search(r"libc6 \(>= ([0-9.]+)\)", depends) or fail(f"no libc6 in Depends: {depends}")
+v = lambda s: tuple(int(p) for p in s.split("."))
+v(m.group(1)) >= v(glibc) or fail(f"Depends says libc6 >= {m.group(1)}, the binary needs GLIBC_{glibc}")
+contents = set(open(f"{x}/contents").read().split())
+for f in ["./usr/bin/quadd", "./etc/quad/quad_v2.toml", "./etc/quad/quad_v2.urdf", "./usr/lib/systemd/system/quadd.service", "./usr/lib/systemd/system/quadd-logger.service", "./lib/udev/rules.d/99-quad.rules"]:
+    f in contents or fail(f"{f} missing")
+conffiles = open(f"{x}/control/conffiles").read().split()
+conffiles == ["/etc/quad/quad_v2.toml", "/etc/quad/quad_v2.urdf"] or fail(f"conffiles {conffiles}")
+post = open(f"{x}/control/postinst").read()
+for s in ["useradd --system", "udevadm control --reload-rules", "deb-systemd-helper enable quadd.service", "deb-systemd-helper enable quadd-logger.service"]:
+    s in post or fail(f"the postinst lacks `{s}`")
+# installing never starts the robot's daemon, and an upgrade never stops or restarts it:
+# only removing the package stops it (SIGTERM: a standing robot sits down first)
+"deb-systemd-invoke" not in post or fail("the postinst starts or restarts a unit")
+prerm = open(f"{x}/control/prerm").read()
+invokes = re.findall(r"deb-systemd-invoke (\w+)", prerm)
+(all(i == "stop" for i in invokes) and prerm.count('[ "$1" = remove ]') == len(invokes)) or fail(f"the prerm does more than stop the units on removal: {invokes}")
+print(f"aarch64: the .deb checks out (arm64, libc6 >= {m.group(1)} for GLIBC_{glibc}, {len(contents)} entries, 2 conffiles, units enabled and not started, the udev rule applied)")
+PY
+# the packaged binary runs and reads the packaged configuration and URDF
+"${qemu[@]}" "$x/root/usr/bin/quadd" model fk --config "$x/root/etc/quad/quad_v2.toml" --leg 1 --q 0,0.5,1.2 --json > /dev/null
+echo "aarch64: $deb: $(stat -c %s "$deb") bytes, quadd in it $(stat -c %s "$x/root/usr/bin/quadd") bytes (stripped); it runs under qemu on the packaged configuration"
+rm -rf "$x"

@@ -103,3 +103,31 @@ fn systemd_finds_nothing_wrong_with_the_units_and_the_deploy_script_ships_every_
     // (a unit it cannot load, an unknown key or section, a bad value: all say the unit's name)
     assert!(!err.contains("quadd.service") && !err.contains("quadd-logger.service"), "systemd-analyze verify: {err}");
 }
+
+#[test]
+fn the_deb_s_metadata_names_files_that_exist_and_its_postinst_is_sound_shell() {
+    // (scripts/aarch64.sh builds the .deb with cargo-deb and checks what is in it)
+    let manifest: toml::Value = toml::from_str(&std::fs::read_to_string(root().join("crates/quadd/Cargo.toml")).unwrap()).unwrap();
+    let deb = &manifest["package"]["metadata"]["deb"];
+    let crate_dir = root().join("crates/quadd");
+    for a in deb["assets"].as_array().unwrap() {
+        let src = a[0].as_str().unwrap();
+        // the binary is cargo's (target/<triple>/release/quadd when cross-built)
+        assert!(src == "target/release/quadd" || crate_dir.join(src).exists(), "asset {src} does not exist");
+    }
+    for c in deb["conf-files"].as_array().unwrap() {
+        let c = c.as_str().unwrap();
+        assert!(deb["assets"].as_array().unwrap().iter().any(|a| format!("/{}", a[1].as_str().unwrap()) == c), "conffile {c} is not installed");
+    }
+    for u in deb["systemd-units"].as_array().unwrap() {
+        let name = u["unit-name"].as_str().unwrap();
+        assert!(crate_dir.join(u["unit-scripts"].as_str().unwrap()).join(format!("{name}.service")).exists(), "{name}.service");
+        // never started by an install, never restarted by an upgrade
+        assert_eq!((u["start"].as_bool(), u["restart-after-upgrade"].as_bool(), u["stop-on-upgrade"].as_bool()), (Some(false), Some(false), Some(false)), "{name}");
+    }
+    let postinst = crate_dir.join(deb["maintainer-scripts"].as_str().unwrap()).join("postinst");
+    let text = std::fs::read_to_string(&postinst).unwrap();
+    assert_eq!(text.matches("#DEBHELPER#").count(), 1, "cargo-deb replaces every #DEBHELPER#, comments too");
+    let o = Command::new("sh").arg("-n").arg(&postinst).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
