@@ -13,8 +13,8 @@
 use std::path::Path;
 use std::process::Command;
 
-use quad_can::emulated::{EmulatedServo, FrameEffects};
 use quad_can::{CanFdFrame, Mode};
+use quad_sim::moteus::{EmulatedServo, FrameEffects};
 use socketcan::id::FdFlags;
 use socketcan::{CanAnyFrame, CanFdSocket, EmbeddedFrame, ExtendedId, Frame, Socket};
 

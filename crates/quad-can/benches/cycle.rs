@@ -10,13 +10,13 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group, criterion_main};
 use moteus_protocol::CanFdFrame;
 use moteus_protocol::command::PositionFormat;
-use quad_can::emulated::FollowingServo;
 use quad_can::pi3hat::{self, Spi};
 use quad_can::plan::{CycleFrames, plan};
 use quad_can::protocol::{decode_reply, encode};
 use quad_can::sim::{SimConfig, SimNetwork};
 use quad_can::wire::BitRates;
 use quad_can::{CommandLimits, JointUnits, PositionTarget, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport};
+use quad_sim::moteus::FollowingServo;
 
 fn specs() -> Vec<ServoSpec> {
     (1..=4u8).flat_map(|b| (1..=3u8).map(move |j| ServoSpec { address: ServoAddress { bus: b, id: 10 * b + j }, units: JointUnits::new(if j == 2 { -1 } else { 1 }) })).collect()
@@ -83,7 +83,7 @@ fn bench(c: &mut Criterion) {
         .iter()
         .zip(&frames)
         .map(|(sp, f)| {
-            let mut srv = quad_can::emulated::EmulatedServo::new(sp.address.id);
+            let mut srv = quad_sim::moteus::EmulatedServo::new(sp.address.id);
             srv.handle(f, &mut Default::default()).unwrap()
         })
         .collect();

@@ -5,9 +5,9 @@
 use moteus_protocol::CanFdFrame;
 
 use crate::cycle::{ServoBus, ServoSpec};
-use crate::emulated::{EmulatedServo, FrameEffects};
 use crate::fdcanusb::{device, interpret_device_line};
 use crate::protocol::{CommandLimits, JointUnits, QueryResolutions, ServoAddress, ServoCommand, decode_reply};
+use crate::server::{encode_reply, parse_request};
 use crate::transport::{Nanos, Transport, TransportError};
 
 /// A transport that delivers given frames (reply routing under fuzzing).
@@ -54,16 +54,17 @@ pub fn parse_everything(data: &[u8]) {
             let _ = device::parse_host_line(line, checksum);
         }
     }
-    // CAN payloads: reply decoding, the emulated servo's request parsing, diagnostic replies
+    // CAN payloads: reply decoding, a servo's request parsing and reply encoding, diagnostic replies
     let units = JointUnits::new(-1);
-    let mut servo = EmulatedServo::new(11);
+    let mut console = data.to_vec();
     for chunk in data.chunks(67) {
         let mut f = frame_from(chunk);
         let _ = decode_reply(&f, &units, &QueryResolutions::default());
         let _ = moteus_protocol::diagnostic::parse_server_to_client(f.payload(), 1);
         f.arbitration_id = (f.arbitration_id & !0x7f) | 11;
-        let mut fx = FrameEffects::default();
-        let _ = servo.handle(&f, &mut fx);
+        if let Some(req) = parse_request(&f, 11) {
+            let _ = encode_reply(11, &req, |reg| reg as f32 * 0.37 - 3.0, &mut console);
+        }
     }
     // reply routing in the scheduler
     let specs: Vec<ServoSpec> = (1..=4u8).flat_map(|b| (1..=3u8).map(move |j| ServoSpec { address: ServoAddress { bus: b, id: 10 * b + j }, units: JointUnits::new(1) })).collect();

@@ -5,8 +5,8 @@
 use moteus_protocol::CanFdFrame;
 use moteus_protocol::command::PositionFormat;
 
-use crate::emulated::EmulatedServo;
 use crate::protocol::{JointUnits, PositionTarget, QueryResolutions, ServoAddress, ServoCommand, encode};
+use crate::server::{encode_reply, parse_request};
 
 use crate::wire::{BitRates, fd_frame_bits};
 
@@ -70,7 +70,7 @@ impl Default for CycleFrames {
 }
 
 /// Plans `servos` (address list) at `rate_hz`. The frames are the ones a cycle
-/// really sends and the reply an emulated moteus gives to them, with
+/// really sends and the reply the protocol encodes for them ([`crate::server`]), with
 /// representative values; their stuff bits are counted exactly.
 pub fn plan(servos: &[ServoAddress], frames: &CycleFrames, rates: BitRates, turnaround_ns: u64, rate_hz: Option<f64>) -> Plan {
     let mut buses: Vec<u8> = servos.iter().map(|s| s.bus).collect();
@@ -85,12 +85,17 @@ pub fn plan(servos: &[ServoAddress], frames: &CycleFrames, rates: BitRates, turn
         for a in &on_bus {
             let mut frame = CanFdFrame::new();
             encode(**a, &ServoCommand::Position(target), &JointUnits::new(1), &frames.format, &frames.query.format(), &mut frame);
-            let mut servo = EmulatedServo::new(a.id);
-            servo.telemetry.position = 0.11;
-            servo.telemetry.velocity = 0.01;
-            servo.telemetry.torque = 1.5;
-            let mut fx = Default::default();
-            let reply = servo.handle(&frame, &mut fx).expect("a query asks for a reply");
+            // the reply as the firmware encodes it, with representative values (stuff bits depend on them)
+            let req = parse_request(&frame, a.id).expect("addressed to the servo");
+            let value = |reg| match reg {
+                0x001 => 0.11,
+                0x002 => 0.01,
+                0x003 => 1.5,
+                0x00d => 22.2,
+                0x00a | 0x00e => 30.0,
+                _ => 0.0,
+            };
+            let reply = encode_reply(a.id, &req, value, &mut Vec::new());
             let c = fd_frame_bits(frame.arbitration_id, frame.payload(), true).nanos(&rates);
             let r = fd_frame_bits(reply.arbitration_id, reply.payload(), true).nanos(&rates);
             cycle_ns = cycle_ns.saturating_add(c).saturating_add(r).saturating_add(turnaround_ns);

@@ -7,10 +7,10 @@ use std::os::fd::FromRawFd;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
-use quad_can::emulated::{EmulatedServo, FrameEffects};
 use quad_can::fdcanusb::FdcanusbTransport;
 use quad_can::fdcanusb::device::{HostLine, finish_line, format_rcv, parse_host_line};
 use quad_can::{CommandLimits, JointUnits, Mode, PositionTarget, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport};
+use quad_sim::moteus::{EmulatedServo, FrameEffects};
 
 struct Peer {
     path: String,

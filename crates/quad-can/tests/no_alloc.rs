@@ -5,9 +5,9 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use quad_can::emulated::FollowingServo;
 use quad_can::sim::{SimConfig, SimNetwork};
 use quad_can::{CommandLimits, JointUnits, PositionTarget, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport};
+use quad_sim::moteus::FollowingServo;
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);

@@ -4,10 +4,10 @@
 //! twelve emulated servos on JC1–JC4: the per-cycle scheduler runs over it
 //! unchanged.
 
-use quad_can::emulated::FollowingServo;
 use quad_can::pi3hat::{Attitude, CanConfig, EmulatedPi3hat, ImuConfig, Pi3hatConfig, Pi3hatTransport, Processor, Spi, reg};
 use quad_can::sim::{SimConfig, SimNetwork};
 use quad_can::{CanFdFrame, CommandLimits, JointUnits, PositionTarget, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport, TransportError};
+use quad_sim::moteus::FollowingServo;
 
 fn specs() -> Vec<ServoSpec> {
     (1..=4u8).flat_map(|b| (1..=3u8).map(move |j| ServoSpec { address: ServoAddress { bus: b, id: 10 * b + j }, units: JointUnits::new(1) })).collect()

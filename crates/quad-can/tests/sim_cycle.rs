@@ -1,11 +1,11 @@
 //! The scheduler on the simulated network: all servos every cycle, faults
 //! counted and reported, timing against the planner's physical minimum.
 
-use quad_can::emulated::FollowingServo;
 use quad_can::plan::{CycleFrames, plan};
 use quad_can::sim::{Fault, SimConfig, SimNetwork};
 use quad_can::wire::BitRates;
 use quad_can::{CommandLimits, JointUnits, Mode, PositionTarget, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport};
+use quad_sim::moteus::FollowingServo;
 
 const LIMITS: CommandLimits = CommandLimits { max_torque_nm: 32.3, max_velocity_rad_s: 60.0, max_watchdog_timeout_s: 0.1 };
 

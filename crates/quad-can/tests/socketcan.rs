@@ -11,9 +11,9 @@
 use std::path::Path;
 
 use moteus_protocol::CanFdFrame;
-use quad_can::emulated::{EmulatedServo, FrameEffects};
 use quad_can::socketcan::SocketCanTransport;
 use quad_can::{CommandLimits, JointUnits, Mode, PositionTarget, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, Transport, TransportError};
+use quad_sim::moteus::{EmulatedServo, FrameEffects};
 use socketcan::id::FdFlags;
 use socketcan::{CanAnyFrame, CanFdSocket, EmbeddedFrame, ExtendedId, Frame, Socket};
 

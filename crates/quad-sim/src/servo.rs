@@ -1,5 +1,5 @@
 //! The physics half of an emulated moteus (the protocol half is
-//! `quad_can::emulated`): the position-mode control law, setpoint velocity and
+//! [`crate::moteus`]): the position-mode control law, setpoint velocity and
 //! acceleration limiting, torque limiting with its limit code, the watchdog,
 //! modes, encoder quantisation, bus voltage and temperature, and injected
 //! faults. Units are moteus': output revolutions, rev/s, N·m at the output.
@@ -10,8 +10,8 @@
 //! code 102 (what homing into a hard stop relies on). No command for
 //! `servo.default_timeout_s` → timeout mode: zero-velocity damping until a stop.
 
+use crate::moteus::{EmulatedServo, FrameEffects};
 use quad_can::Mode;
-use quad_can::emulated::{EmulatedServo, FrameEffects};
 
 /// moteus fault / limit codes used here.
 pub mod codes {
@@ -95,7 +95,7 @@ impl FrameBounds {
     /// Why a position-mode command breaks the bounds, if it does. NaN is allowed
     /// where it has a meaning on the wire: position (velocity only), maximum
     /// torque and the velocity/acceleration limits (the servo's defaults).
-    pub fn check(&self, c: &quad_can::emulated::PositionRegisters) -> Option<String> {
+    pub fn check(&self, c: &crate::moteus::PositionRegisters) -> Option<String> {
         let f = |v: f32| v as f64;
         let (lo, hi) = self.position_rev;
         if !c.position.is_nan() && !(lo..=hi).contains(&f(c.position)) {
@@ -157,7 +157,7 @@ pub struct SimServo {
     /// A commanded position still to be reached (consumed on arrival, as moteus does).
     target: Option<f64>,
     /// A command received ahead of the physics: applied when the physics reaches its time.
-    pending: Option<(u64, quad_can::emulated::PositionRegisters, Mode)>,
+    pending: Option<(u64, crate::moteus::PositionRegisters, Mode)>,
     integral: f64,
     last_command_ns: Option<u64>,
     /// The torque the servo applies this step, N·m (for the plant).

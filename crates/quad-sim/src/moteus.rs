@@ -1,17 +1,15 @@
 //! The protocol half of an emulated moteus: a register file that answers the
-//! real wire protocol — register writes and reads at the resolutions asked,
-//! mode changes, position-mode command registers, the diagnostic text channel
-//! (`conf set/get/write`, `d cfg-set-output`). What moves the output (the
-//! control law, physics, watchdog) belongs to whoever owns the servo's plant
-//! (quad-sim); it reads [`EmulatedServo::command`] and writes the telemetry
+//! real wire protocol (parsed and encoded by `quad_can::server`) — register
+//! writes and reads, mode changes, position-mode command registers, the
+//! diagnostic text channel (`conf set/get/write`, `d cfg-set-output`). What
+//! moves the output (the control law, physics, watchdog) is the plant's
+//! (`servo.rs`): it reads [`EmulatedServo::command`] and writes the telemetry
 //! fields. Values here are moteus units: output revolutions, rev/s, N·m.
 
 use std::collections::BTreeMap;
 
-use moteus_protocol::{
-    CLIENT_POLL_SERVER, CanFdFrame, Mode, REPLY_FLOAT, REPLY_INT8, REPLY_INT16, REPLY_INT32, Resolution, SERVER_TO_CLIENT, Subframe, SubframeType, Value, WriteCanData, calculate_arbitration_id,
-    parse_arbitration_id, parse_frame, scaling,
-};
+use quad_can::server::{ServerRequest, encode_reply, parse_request};
+use quad_can::{CanFdFrame, Mode};
 
 /// The position-mode command registers (0x020–0x029), in moteus units; NaN = unset.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -89,22 +87,10 @@ pub struct FrameEffects {
     pub commanded_mode: Option<Mode>,
 }
 
-const MAX_READS: usize = 48;
 /// Longest console line the emulated servo buffers without a newline, bytes.
 pub const MAX_CONSOLE_LINE: usize = 256;
 /// Most console output it keeps for a client to poll, bytes.
 const MAX_CONSOLE_BACKLOG: usize = 4096;
-
-/// What a received frame wants back: its register reads and diagnostic poll.
-#[derive(Debug, Clone, Copy)]
-pub struct ReplyRequest {
-    reads: [(u16, Resolution); MAX_READS],
-    n_reads: usize,
-    poll: Option<(u16, usize)>,
-    source: i8,
-    prefix: u16,
-    channel: Option<usize>,
-}
 
 /// One emulated moteus controller.
 #[derive(Debug, Clone)]
@@ -122,22 +108,6 @@ pub struct EmulatedServo {
     diag_out: Vec<u8>,
     /// Dropping the rest of an overlong console line.
     diag_skip: bool,
-}
-
-fn register_scaling(reg: u16) -> &'static moteus_protocol::Scaling {
-    match reg {
-        0x001 | 0x006 | 0x020 | 0x026 => &scaling::POSITION,
-        0x002 | 0x021 | 0x028 => &scaling::VELOCITY,
-        0x003 | 0x022 | 0x025 => &scaling::TORQUE,
-        0x004 | 0x005 => &scaling::CURRENT,
-        0x007 => &scaling::POWER,
-        0x00a | 0x00e => &scaling::TEMPERATURE,
-        0x00d => &scaling::VOLTAGE,
-        0x023 | 0x024 => &scaling::PWM,
-        0x027 => &scaling::TIME,
-        0x029 => &scaling::ACCELERATION,
-        _ => &scaling::INT,
-    }
 }
 
 impl EmulatedServo {
@@ -217,103 +187,28 @@ impl EmulatedServo {
     /// Applies a frame's writes and diagnostic data; returns what to reply, if
     /// the frame is addressed to this servo and asks for a reply. The plant
     /// may update the telemetry before [`EmulatedServo::reply`] encodes it.
-    pub fn receive(&mut self, frame: &CanFdFrame, effects: &mut FrameEffects) -> Option<ReplyRequest> {
-        let (source, dest, prefix) = parse_arbitration_id(frame.arbitration_id);
-        if dest as u8 != self.id {
-            return None;
-        }
-        let mut req = ReplyRequest { reads: [(0, Resolution::Ignore); MAX_READS], n_reads: 0, poll: None, source, prefix, channel: frame.channel };
-        let mut writes: [(u16, f32); MAX_READS] = [(0, 0.0); MAX_READS];
-        let mut n_writes = 0;
-        // moteus-protocol 0.5.5's parser reads a (non-flow) poll's max length as a
-        // data length and gives up on the frame: take a leading poll ourselves.
-        let mut payload = frame.payload();
-        if payload.first() == Some(&CLIENT_POLL_SERVER) && payload.len() >= 3 && payload[1] < 0x80 && payload[2] < 0x80 {
-            req.poll = Some((payload[1] as u16, payload[2] as usize));
-            payload = &payload[3..];
-        }
-        for sub in parse_frame(payload) {
-            match sub {
-                // (more than MAX_READS of either in one frame: the rest are dropped)
-                Subframe::Register { subframe_type: SubframeType::Write, register, value: Some(v), .. } if n_writes < writes.len() => {
-                    writes[n_writes] = (register, value_f32(&v, register));
-                    n_writes += 1;
-                }
-                Subframe::Register { subframe_type: SubframeType::Read, register, resolution, .. } if req.n_reads < req.reads.len() => {
-                    req.reads[req.n_reads] = (register, resolution);
-                    req.n_reads += 1;
-                }
-                Subframe::Stream { subframe_type: SubframeType::StreamClientToServer, channel: 1, data } => {
-                    self.diag_in.extend_from_slice(data);
-                    self.process_diagnostic();
-                }
-                Subframe::Stream { subframe_type: SubframeType::StreamClientPollServer, channel, data } => {
-                    req.poll = Some((channel, data.last().copied().unwrap_or(0) as usize));
-                }
-                _ => {}
-            }
+    pub fn receive<'a>(&mut self, frame: &'a CanFdFrame, effects: &mut FrameEffects) -> Option<ServerRequest<'a>> {
+        let req = parse_request(frame, self.id)?;
+        if let Some(data) = req.console {
+            self.diag_in.extend_from_slice(data);
+            self.process_diagnostic();
         }
         // the mode write first (it resets the other command registers), then the rest in order
-        if let Some(&(r, v)) = writes[..n_writes].iter().find(|(r, _)| *r == 0) {
+        if let Some(&(r, v)) = req.writes().iter().find(|(r, _)| *r == 0) {
             self.write_register(r, v, effects);
         }
-        for &(r, v) in writes[..n_writes].iter().filter(|(r, _)| *r != 0) {
+        for &(r, v) in req.writes().iter().filter(|(r, _)| *r != 0) {
             self.write_register(r, v, effects);
         }
-        (frame.arbitration_id & 0x8000 != 0).then_some(req)
+        req.reply.then_some(req)
     }
 
     /// Encodes the reply to a request from the current registers.
-    pub fn reply(&mut self, req: &ReplyRequest) -> CanFdFrame {
-        let mut reply = CanFdFrame::new();
-        reply.arbitration_id = calculate_arbitration_id(self.id as i8, req.source, req.prefix, false);
-        reply.channel = req.channel;
-        let mut w = WriteCanData::new(&mut reply);
-        // consecutive registers of one resolution share a header, as moteus replies
-        let reads = &req.reads[..req.n_reads];
-        let mut i = 0;
-        while i < reads.len() {
-            let (start, res) = reads[i];
-            let mut count = 1;
-            while i + count < reads.len() && reads[i + count].1 == res && reads[i + count].0 as u32 == start as u32 + count as u32 {
-                count += 1;
-            }
-            let base = match res {
-                Resolution::Int8 => REPLY_INT8,
-                Resolution::Int16 => REPLY_INT16,
-                Resolution::Int32 => REPLY_INT32,
-                _ => REPLY_FLOAT,
-            };
-            if count <= 3 {
-                w.write_u8(base | count as u8);
-            } else {
-                w.write_u8(base);
-                w.write_varuint(count as u32);
-            }
-            w.write_varuint(start as u32);
-            for k in 0..count {
-                // (registers come from the wire: no overflow even for nonsense)
-                let reg = start.wrapping_add(k as u16);
-                let v = self.read_register(reg);
-                match reg {
-                    0x000 | 0x00b | 0x00c | 0x00f => w.write_int(v as i32, res),
-                    _ => w.write_mapped(v, register_scaling(reg), res),
-                }
-            }
-            i += count;
-        }
-        if let Some((channel, max)) = req.poll {
-            let n = self.diag_out.len().min(max).min(w.remaining().saturating_sub(3));
-            w.write_u8(SERVER_TO_CLIENT);
-            w.write_u8(channel as u8);
-            w.write_u8(n as u8);
-            let mut chunk = [0u8; 64];
-            for (c, b) in chunk.iter_mut().zip(self.diag_out.drain(..n)) {
-                *c = b;
-            }
-            w.write_bytes(&chunk[..n]);
-        }
-        reply
+    pub fn reply(&mut self, req: &ServerRequest<'_>) -> CanFdFrame {
+        let mut out = std::mem::take(&mut self.diag_out);
+        let frame = encode_reply(self.id, req, |reg| self.read_register(reg), &mut out);
+        self.diag_out = out;
+        frame
     }
 
     fn process_diagnostic(&mut self) {
@@ -403,13 +298,6 @@ fn fmt_conf(v: f64) -> String {
     if v.is_nan() { "nan".into() } else { format!("{v:.6}") }
 }
 
-fn value_f32(v: &Value, reg: u16) -> f32 {
-    match reg {
-        0x000 | 0x00f => v.to_i32() as f32,
-        _ => v.to_f32(register_scaling(reg)),
-    }
-}
-
 /// A servo whose output follows its position command at once: a stand-in
 /// plant for testing the bus layer (scheduling, routing, timing) without
 /// physics. The simulator's servos (quad-sim) model the real control law.
@@ -424,11 +312,11 @@ impl FollowingServo {
     }
 }
 
-impl crate::sim::SimDevice for FollowingServo {
+impl quad_can::sim::SimDevice for FollowingServo {
     fn id(&self) -> u8 {
         self.servo.id
     }
-    fn on_frame(&mut self, frame: &CanFdFrame, _now: crate::transport::Nanos) -> Option<CanFdFrame> {
+    fn on_frame(&mut self, frame: &CanFdFrame, _now: quad_can::Nanos) -> Option<CanFdFrame> {
         let mut fx = FrameEffects::default();
         let req = self.servo.receive(frame, &mut fx);
         if let Some(mode) = fx.commanded_mode {
@@ -450,7 +338,7 @@ mod tests {
 
     fn console_frame(id: u8, text: &[u8]) -> CanFdFrame {
         let mut f = CanFdFrame::new();
-        f.arbitration_id = calculate_arbitration_id(0, id as i8, 0, false);
+        f.arbitration_id = moteus_protocol::calculate_arbitration_id(0, id as i8, 0, false);
         f.size = moteus_protocol::diagnostic::write_client_to_server(1, text, &mut f.data);
         f
     }
