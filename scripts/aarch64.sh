@@ -99,7 +99,7 @@ rm -f "$log"
 # The .deb for arm64 (cargo-deb, from the binary above): the binary, the configuration
 # as conffiles, the units enabled but never started by the install, the udev rule
 # applied by the postinst (crates/quadd/Cargo.toml [package.metadata.deb]).
-if ! cargo deb --version 2> /dev/null | grep -q "3.8.0"; then
+if ! cargo deb --version 2> /dev/null | grep -qE '(^| )3\.8\.0( |$)'; then
   cargo install -q --locked cargo-deb --version 3.8.0
 fi
 rm -f target/debian/quadd_*_arm64.deb
@@ -130,10 +130,17 @@ for s in ["useradd --system", "udevadm control --reload-rules", "deb-systemd-hel
 # only removing the package stops it (SIGTERM: a standing robot sits down first)
 "deb-systemd-invoke" not in post or fail("the postinst starts or restarts a unit")
 prerm = open(f"{x}/control/prerm").read()
-invokes = re.findall(r"deb-systemd-invoke (\w+)", prerm)
-(all(i == "stop" for i in invokes) and prerm.count('[ "$1" = remove ]') == len(invokes)) or fail(f"the prerm does more than stop the units on removal: {invokes}")
+invokes = re.findall(r"deb-systemd-invoke (\w+) ([\w.-]+)", prerm)
+units = sorted(u for _, u in invokes)
+(units == ["quadd-logger.service", "quadd.service"] and all(a == "stop" for a, _ in invokes) and prerm.count('[ "$1" = remove ]') == len(invokes)) or fail(f"the prerm must stop both units on removal and do nothing else: {invokes}")
+for script in ["preinst", "postrm"]:
+    try:
+        "deb-systemd-invoke" not in open(f"{x}/control/{script}").read() or fail(f"the {script} starts, stops or restarts a unit")
+    except FileNotFoundError:
+        pass
 print(f"aarch64: the .deb checks out (arm64, libc6 >= {m.group(1)} for GLIBC_{glibc}, {len(contents)} entries, 2 conffiles, units enabled and not started, the udev rule applied)")
 PY
+aarch64-linux-gnu-readelf -S "$x/root/usr/bin/quadd" | grep -q '\.symtab' && { echo "aarch64: the packaged quadd is not stripped" >&2; exit 1; }
 # the packaged binary runs and reads the packaged configuration and URDF
 "${qemu[@]}" "$x/root/usr/bin/quadd" model fk --config "$x/root/etc/quad/quad_v2.toml" --leg 1 --q 0,0.5,1.2 --json > /dev/null
 echo "aarch64: $deb: $(stat -c %s "$deb") bytes, quadd in it $(stat -c %s "$x/root/usr/bin/quadd") bytes (stripped); it runs under qemu on the packaged configuration"

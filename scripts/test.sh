@@ -31,6 +31,8 @@ cargo test --workspace --features quadd/live
 status=$?
 # the robot's build, without the simulator (quad-sim, rapier): what it refuses and what it keeps
 cargo test -p quadd --no-default-features --test robot_build || status=1
+# (leave target/debug/quadd the default build, with the simulator, as scripts expect)
+cargo build -q -p quadd || status=1
 
 if [ -s "$skips" ]; then
   echo

@@ -1,8 +1,9 @@
 //! `quadd servos jog` as a user runs it on the stand, against `quadd sim serve`
-//! (the simulated robot behind emulated fdcanusbs, one per bus): a jog moves the
-//! joint and back and stops the servo; a configuration with a wrong direction is
-//! caught before anything moves, on the stand and at rest; bad input is refused
-//! before any device is opened.
+//! (the simulated robot behind emulated fdcanusbs, one per bus, whose servos
+//! power up knowing their outputs only modulo a rotor turn, as moteus does): a
+//! jog of a homed leg moves the joint and back and stops the servo; one before
+//! homing moves nothing; a configuration with a wrong direction is caught, on
+//! the stand and at rest; bad input is refused before any device is opened.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
@@ -11,12 +12,10 @@ use serde_json::Value;
 
 const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
 
-/// `quadd sim serve --per-bus` (on the stand or lying at rest); its ptys, comma-separated.
-fn serve(on_stand: bool) -> (Child, String) {
+/// `quadd sim serve --per-bus` with these flags (`--on-stand`, `--homed`); its ptys, comma-separated.
+fn serve(flags: &[&str]) -> (Child, String) {
     let mut args = vec!["sim", "serve", "--per-bus", "--seconds", "60"];
-    if on_stand {
-        args.push("--on-stand");
-    }
+    args.extend(flags);
     let mut child = Command::new(env!("CARGO_BIN_EXE_quadd")).current_dir(ROOT).args(&args).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
     let mut out = BufReader::new(child.stdout.take().unwrap());
     let mut ptys = Vec::new();
@@ -48,9 +47,15 @@ fn config_with(leg_direction: &str, replacement: &str, name: &str) -> String {
 
 #[test]
 fn a_jog_on_the_stand_moves_the_joint_and_back_and_stops_it() {
-    let (mut server, ptys) = serve(true);
+    // homed, then lifted onto the stand powered
+    let (mut server, ptys) = serve(&["--on-stand", "--homed"]);
+    // the limp legs hang where gravity holds no torque: the direction is the operator's to confirm
+    let (ok, out, _) = quadd(&["servos", "jog", "--servo", "13", "--hold", "0.4", "--json", "--fdcanusb", &ptys]);
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["direction_check"], "unclear", "{v}");
+    assert!(!ok && v["motion_confirmed"] == false && v["ok"] == false && v["stopped"] == true, "not confirmed (no terminal, no --yes): fails: {v}");
     for id in ["13", "22"] {
-        let (ok, out, err) = quadd(&["servos", "jog", "--servo", id, "--rad", "0.15", "--hold", "0.4", "--json", "--fdcanusb", &ptys]);
+        let (ok, out, err) = quadd(&["servos", "jog", "--yes", "--servo", id, "--rad", "0.15", "--hold", "0.4", "--json", "--fdcanusb", &ptys]);
         assert!(ok, "servo {id}: {out}\n{err}");
         let v: Value = serde_json::from_str(&out).unwrap();
         let jog = v["jog_rad"].as_f64().unwrap();
@@ -62,23 +67,41 @@ fn a_jog_on_the_stand_moves_the_joint_and_back_and_stops_it() {
         // the servo's own turns: the configured direction's sign, 1/2π of the joint's
         let dir = v["direction"].as_f64().unwrap();
         assert!((v["moved_servo_rev"].as_f64().unwrap() - dir * v["moved_rad"].as_f64().unwrap() / std::f64::consts::TAU).abs() < 1e-9);
-        assert!(["agrees", "unclear"].contains(&v["direction_check"].as_str().unwrap()), "{v}");
+        assert!(["agrees", "unclear"].contains(&v["direction_check"].as_str().unwrap()) && v["motion_confirmed"] == true, "{v}");
         let foot = v["foot_moves_per_plus_m"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap().powi(2)).sum::<f64>().sqrt();
         assert!(foot > 0.005, "a 0.15 rad jog moves the foot: {v}");
     }
     // a knee whose configured direction is wrong reads outside its range: nothing moves
     let flipped = config_with("direction = [1, -1, 1]", "direction = [1, -1, -1]", "knee");
-    let (ok, out, err) = quadd(&["servos", "--config", &flipped, "jog", "--servo", "13", "--fdcanusb", &ptys]);
+    let (ok, out, err) = quadd(&["servos", "--config", &flipped, "jog", "--yes", "--servo", "13", "--fdcanusb", &ptys]);
     assert!(!ok && err.contains("outside the URDF's range") && err.contains("Nothing was moved"), "{out}\n{err}");
+    // a shoulder whose direction is wrong reads in range, but holds the jogged pose with
+    // far less torque than the model says the mirrored pose it reads needs: fails, --yes or not
+    let flipped = config_with("direction = [1, -1, 1]", "direction = [-1, -1, 1]", "shoulder-stand");
+    let (ok, out, err) = quadd(&["servos", "--config", &flipped, "jog", "--yes", "--servo", "11", "--json", "--fdcanusb", &ptys]);
+    assert!(!ok, "{out}\n{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert!(v["direction_check"] == "disagrees" && v["stopped"] == true, "{v}");
+    server.kill().unwrap();
+    let _ = server.wait();
+}
+
+#[test]
+fn before_homing_a_jog_on_the_stand_moves_nothing() {
+    // powered up on the stand: every reading is right only modulo a rotor turn
+    let (mut server, ptys) = serve(&["--on-stand"]);
+    let (ok, out, err) = quadd(&["servos", "jog", "--yes", "--servo", "12", "--fdcanusb", &ptys]);
+    assert!(!ok && err.contains("has not been re-zeroed since it powered up") && err.contains("Nothing was moved"), "{out}\n{err}");
     server.kill().unwrap();
     let _ = server.wait();
 }
 
 #[test]
 fn at_rest_the_readings_are_checked_against_the_resting_pose_and_nothing_moves() {
-    let (mut server, ptys) = serve(false);
-    // the emulated servos power up off by whole rotor turns (as moteus does): still right
-    for id in ["11", "21", "31", "41"] {
+    let (mut server, ptys) = serve(&[]);
+    // the emulated servos power up off by whole rotor turns (as moteus does): still right,
+    // the knees (which rest on their stops, at the end of their range) included
+    for id in ["11", "21", "31", "41", "13", "43"] {
         let (ok, out, err) = quadd(&["servos", "jog", "--at-rest", "--servo", id, "--json", "--fdcanusb", &ptys]);
         assert!(ok, "servo {id}: {out}\n{err}");
         let v: Value = serde_json::from_str(&out).unwrap();

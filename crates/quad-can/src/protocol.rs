@@ -246,6 +246,46 @@ impl QueryResolutions {
     }
 }
 
+/// Register 0x00c's values: how a servo knows its output position.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HomeState {
+    /// Relative only: no absolute reference at all.
+    Relative,
+    /// Latched at power-up from the rotor's encoder: right only modulo one rotor
+    /// turn at the output (1/19 rev behind 19:1) until re-zeroed.
+    Rotor,
+    /// Re-zeroed (`d cfg-set-output`, set-output nearest/exact): absolute.
+    Output,
+}
+
+/// Encodes a query for a servo's home state (register 0x00c) alone.
+pub fn encode_home_state_query(addr: ServoAddress, frame: &mut CanFdFrame) {
+    *frame = CanFdFrame::new();
+    frame.arbitration_id = calculate_arbitration_id(0, addr.id as i8, 0, true);
+    frame.channel = Some(addr.bus as usize);
+    let mut q = QueryFormat::default();
+    (q.mode, q.position, q.velocity, q.torque, q.voltage, q.temperature, q.fault) =
+        (Resolution::Ignore, Resolution::Ignore, Resolution::Ignore, Resolution::Ignore, Resolution::Ignore, Resolution::Ignore, Resolution::Ignore);
+    q.home_state = Resolution::Int8;
+    q.serialize(frame);
+}
+
+/// The home state in a reply from servo `id`, if the reply is its and carries register 0x00c.
+pub fn decode_home_state(frame: &CanFdFrame, id: u8) -> Option<HomeState> {
+    if reply_source(frame.arbitration_id).ok()? != id {
+        return None;
+    }
+    moteus_protocol::parse_frame(frame.payload()).find_map(|s| match s {
+        moteus_protocol::Subframe::Register { subframe_type: moteus_protocol::SubframeType::Response, register: 0x00c, value: Some(v), .. } => match v.to_i32() {
+            0 => Some(HomeState::Relative),
+            1 => Some(HomeState::Rotor),
+            2 => Some(HomeState::Output),
+            _ => None,
+        },
+        _ => None,
+    })
+}
+
 /// A servo's state in joint units.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ServoState {

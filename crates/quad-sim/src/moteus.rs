@@ -60,6 +60,9 @@ pub struct Telemetry {
     pub motor_temperature: f32,
     pub fault: i8,
     pub trajectory_complete: bool,
+    /// Register 0x00c: 0 relative only, 1 rotor (latched at power-up, ambiguous by
+    /// whole rotor turns at the output), 2 output (re-zeroed).
+    pub home_state: u8,
 }
 
 impl Default for Telemetry {
@@ -76,6 +79,7 @@ impl Default for Telemetry {
             motor_temperature: 30.0,
             fault: 0,
             trajectory_complete: false,
+            home_state: 0,
         }
     }
 }
@@ -137,6 +141,7 @@ impl EmulatedServo {
             0x005 => t.d_current,
             0x00a => t.motor_temperature,
             0x00b => t.trajectory_complete as u8 as f32,
+            0x00c => t.home_state as f32,
             0x00d => t.voltage,
             0x00e => t.temperature,
             0x00f => t.fault as f32,

@@ -23,6 +23,22 @@ pub mod codes {
     pub const UNDER_VOLTAGE: i8 = 40;
     /// Motor driver fault.
     pub const MOTOR_DRIVER: i8 = 33;
+    /// A stop position given with a velocity or acceleration limit (`fw/error.h`: kStopPositionDeprecated).
+    pub const STOP_POSITION_DEPRECATED: i8 = 45;
+}
+
+/// A position command as the firmware prepares it when it arrives
+/// (`BldcServoControl::PrepareCommand`, bldc_servo_control.h): the limits
+/// resolved against the configuration once, not every cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct Prepared {
+    /// rev/s and rev/s²; None: no limit.
+    velocity_limit: Option<f64>,
+    accel_limit: Option<f64>,
+    /// The commanded velocity, clamped to the velocity limit (NaN: 0).
+    velocity: f64,
+    /// The stop position, rev (none: NaN on the wire).
+    stop: Option<f64>,
 }
 
 /// Parameters of one actuator (from the URDF and the servo's configuration).
@@ -149,8 +165,13 @@ pub struct SimServo {
     pub registers: EmulatedServo,
     pub params: ActuatorParams,
     pub fault: InjectedFault,
-    /// Output position offset: reported = true + offset (re-zeroing).
+    /// Output position offset: reported = true + offset. Set at power-up (the
+    /// first step) as the firmware latches it, and by every re-zero.
     pub offset_rev: f64,
+    /// Whether the first step has latched the power-up position.
+    powered_up: bool,
+    /// The position command as prepared on arrival.
+    prepared: Prepared,
     /// Setpoint trajectory state (velocity/accel limited).
     setpoint_pos: f64,
     setpoint_vel: f64,
@@ -200,6 +221,8 @@ impl SimServo {
             params,
             fault: InjectedFault::default(),
             offset_rev: 0.0,
+            powered_up: false,
+            prepared: Prepared::default(),
             setpoint_pos: 0.0,
             setpoint_vel: 0.0,
             target: None,
@@ -216,6 +239,20 @@ impl SimServo {
 
     pub fn id(&self) -> u8 {
         self.registers.id
+    }
+
+    /// As homing leaves a servo: its output re-zeroed to the true angle (plus
+    /// `motor_position.output.offset`), home state 2 — the robot homed, kept
+    /// powered and lifted onto the stand (`quadd sim serve --homed`). Powered up
+    /// here if it was not yet.
+    pub fn rezero_to_truth(&mut self) {
+        let new = conf(&self.registers, "motor_position.output.offset", 0.0);
+        let d = new - self.offset_rev;
+        self.offset_rev = new;
+        self.powered_up = true;
+        self.registers.telemetry.position += d as f32;
+        self.setpoint_pos += d;
+        self.registers.telemetry.home_state = 2;
     }
 
     /// A frame arrived at `now_ns`: protocol first, then what it means for the physics.
@@ -250,6 +287,7 @@ impl SimServo {
             let true_pos = self.registers.telemetry.position as f64 - self.offset_rev;
             self.offset_rev = x - true_pos;
             self.registers.telemetry.position = x as f32;
+            self.registers.telemetry.home_state = 2;
             self.setpoint_pos = x;
         }
         req.map(|r| self.registers.reply(&r))
@@ -257,6 +295,7 @@ impl SimServo {
 
     fn command(&mut self, mode: Mode, now_ns: u64) {
         let c = self.registers.command;
+        let prepared = Self::prepare(&self.registers, &c);
         let t = &mut self.registers.telemetry;
         let faulted = t.mode == Mode::Fault || self.fault.fault_code.is_some();
         match mode {
@@ -278,9 +317,58 @@ impl SimServo {
                 }
                 self.target = (mode == Mode::Position && c.position.is_finite()).then_some(c.position as f64);
                 self.last_command_ns = Some(now_ns);
+                if mode == Mode::Position {
+                    let mut p = prepared;
+                    // a stop position with any limit: no valid use, the firmware faults (bldc_servo_control.h PrepareCommand)
+                    if p.stop.is_some() && (p.velocity_limit.is_some() || p.accel_limit.is_some()) {
+                        t.mode = Mode::Fault;
+                        t.fault = codes::STOP_POSITION_DEPRECATED;
+                        self.target = None;
+                    }
+                    // no position, a stop and a velocity: the velocity's sign moves towards the stop
+                    if let Some(sp) = p.stop
+                        && self.target.is_none()
+                        && p.velocity != 0.0
+                    {
+                        p.velocity = p.velocity.abs() * if sp > t.position as f64 { 1.0 } else { -1.0 };
+                    }
+                    self.prepared = p;
+                }
             }
             _ => {}
         }
+    }
+
+    /// Resolves a position command's limits as the firmware does on arrival:
+    /// NaN takes `servo.default_velocity_limit` / `default_accel_limit`, a
+    /// negative value means no limit, 0 is a limit; with either limit in force
+    /// the velocity limit is at most `servo.max_velocity` (and is that when only
+    /// an acceleration limit is given); the commanded velocity is clamped to it.
+    fn prepare(r: &EmulatedServo, c: &crate::moteus::PositionRegisters) -> Prepared {
+        let cfg = |k: &str| r.config.get(k).copied().unwrap_or(f64::NAN);
+        let resolve = |v: f32, default: f64| {
+            let v = v as f64;
+            if v.is_nan() {
+                default
+            } else if v < 0.0 {
+                f64::NAN
+            } else {
+                v
+            }
+        };
+        let (mut vlim, alim) = (resolve(c.velocity_limit, cfg("servo.default_velocity_limit")), resolve(c.accel_limit, cfg("servo.default_accel_limit")));
+        // (a negative default is no limit too)
+        let (mut vlim_s, alim_s) = (vlim.is_finite() && vlim >= 0.0, alim.is_finite() && alim >= 0.0);
+        if vlim_s || alim_s {
+            let max_velocity = conf(r, "servo.max_velocity", 10.0);
+            vlim = if vlim_s { vlim.min(max_velocity) } else { max_velocity };
+            vlim_s = true;
+        }
+        let mut velocity = if c.velocity.is_finite() { c.velocity as f64 } else { 0.0 };
+        if vlim_s {
+            velocity = velocity.clamp(-vlim, vlim);
+        }
+        Prepared { velocity_limit: vlim_s.then_some(vlim), accel_limit: alim_s.then_some(alim), velocity, stop: c.stop_position.is_finite().then_some(c.stop_position as f64) }
     }
 
     /// Advances the servo by `dt` at time `now_ns` given the measured output
@@ -295,6 +383,19 @@ impl SimServo {
             self.command(mode, at);
         }
         let p = self.params;
+        if !self.powered_up {
+            // moteus latches its output position at power-up from the rotor's absolute
+            // encoder, which knows the output only modulo one rotor turn: the true angle
+            // (plus `motor_position.output.offset`) wrapped into ±half a rotor turn at the
+            // output (motor_position.h), home state 1 until a re-zero (moteus_controller.cc)
+            let turn = conf(&self.registers, "motor_position.rotor_to_output_ratio", 1.0 / 19.0).abs();
+            let cfg_offset = conf(&self.registers, "motor_position.output.offset", 0.0);
+            let raw = true_pos_rev + cfg_offset;
+            let latched = raw - (raw / turn).round() * turn;
+            self.offset_rev = latched - true_pos_rev;
+            self.registers.telemetry.home_state = 1;
+            self.powered_up = true;
+        }
         let kp = conf(&self.registers, "servo.pid_position.kp", 150.0);
         let ki = conf(&self.registers, "servo.pid_position.ki", 0.0);
         let kd = conf(&self.registers, "servo.pid_position.kd", 10.0);
@@ -310,8 +411,8 @@ impl SimServo {
         let timeout_mode = conf(&self.registers, "servo.timeout_mode", 12.0) as i32;
         let timeout_max = conf(&self.registers, "servo.timeout_max_torque_Nm", 5.0).max(0.0);
         let max_velocity = conf(&self.registers, "servo.max_velocity", 10.0);
-        let default_vlim = self.registers.config.get("servo.default_velocity_limit").copied().unwrap_or(f64::NAN);
-        let default_alim = self.registers.config.get("servo.default_accel_limit").copied().unwrap_or(f64::NAN);
+        let servo_min = self.registers.config.get("servopos.position_min").copied().unwrap_or(f64::NAN);
+        let servo_max = self.registers.config.get("servopos.position_max").copied().unwrap_or(f64::NAN);
 
         let supply = self.fault.supply_v.unwrap_or(p.supply_v);
         let c = self.registers.command;
@@ -346,19 +447,7 @@ impl SimServo {
         let mut fault_code: i8 = if t.mode == Mode::Fault { t.fault } else { 0 };
         let torque = match t.mode {
             Mode::Position => {
-                let vcmd = if c.velocity.is_finite() { c.velocity as f64 } else { 0.0 };
-                // moteus: a non-finite or negative limit is no limit
-                let limit = |v: f32, default: f64| {
-                    let v = v as f64;
-                    if v.is_finite() && v > 0.0 {
-                        Some(v)
-                    } else if default.is_finite() && default > 0.0 {
-                        Some(default)
-                    } else {
-                        None
-                    }
-                };
-                let (vlim, alim) = (limit(c.velocity_limit, default_vlim), limit(c.accel_limit, default_alim));
+                let Prepared { velocity_limit: vlim, accel_limit: alim, velocity: vcmd, stop } = self.prepared;
                 let max_dv = alim.map_or(f64::INFINITY, |a| a * dt);
                 match self.target {
                     // unlimited: the setpoint jumps to the command, then moves at its velocity
@@ -386,6 +475,29 @@ impl SimServo {
                         self.setpoint_vel += (vcmd - self.setpoint_vel).clamp(-max_dv, max_dv);
                         self.setpoint_pos += self.setpoint_vel * dt;
                     }
+                }
+                // the setpoint saturates at servopos.position_min/max, and a stop position
+                // holds it once it would move on past (bldc_servo_position.h): velocity 0 there
+                let mut hit_limit = false;
+                if servo_min.is_finite() && self.setpoint_pos < servo_min {
+                    self.setpoint_pos = servo_min;
+                    hit_limit = true;
+                }
+                if servo_max.is_finite() && self.setpoint_pos > servo_max {
+                    self.setpoint_pos = servo_max;
+                    hit_limit = true;
+                }
+                if let Some(sp) = stop
+                    && (self.setpoint_pos - sp).signum() * self.setpoint_vel > 0.0
+                    && self.setpoint_pos != sp
+                {
+                    self.setpoint_pos = sp;
+                    self.target = None;
+                    self.prepared.velocity = 0.0;
+                    hit_limit = true;
+                }
+                if hit_limit {
+                    self.setpoint_vel = 0.0;
                 }
                 let v_ref = self.setpoint_vel;
                 let e = self.setpoint_pos - pos;
@@ -593,8 +705,11 @@ mod tests {
     fn cfg_set_output_rezeroes_and_encoder_quantises() {
         let mut s = SimServo::new(11, ActuatorParams::default());
         s.step(0, 0.001, 0.1234567, 0.0);
+        // at power-up: the true 0.1234567 rev wrapped into ±1/38 rev (two rotor turns off), quantised
         let q = s.registers.telemetry.position as f64;
-        assert!((q - 0.1234567).abs() < 1.0 / (16384.0 * 19.0) && q != 0.1234567);
+        let latched = 0.1234567 - 2.0 / 19.0;
+        assert!((q - latched).abs() < 1.0 / (16384.0 * 19.0) && q != latched, "{q}");
+        assert_eq!(s.registers.telemetry.home_state, 1);
         // d cfg-set-output 0.099 over the diagnostic channel
         let mut f = quad_can::CanFdFrame::new();
         f.arbitration_id = 0x000b;
@@ -603,6 +718,119 @@ mod tests {
         s.on_frame(&f, 1_000_000);
         s.step(2_000_000, 0.001, 0.1234567, 0.0);
         assert!((s.registers.telemetry.position as f64 - 0.099).abs() < 1e-5);
+        assert_eq!(s.registers.telemetry.home_state, 2);
+    }
+
+    /// moteus latches its output position at power-up modulo one rotor turn
+    /// (motor_position.h): whatever the true angle, the first reading lies within
+    /// ±1/38 rev at 19:1 and differs from the truth by whole 1/19 rev turns.
+    #[test]
+    fn the_power_up_position_is_the_true_one_wrapped_into_half_a_rotor_turn() {
+        for truth in [-0.4, -0.03, 0.0, 0.02, 0.099, 0.25] {
+            let mut s = SimServo::new(11, ActuatorParams::default());
+            s.step(0, 0.001, truth, 0.0);
+            let q = s.registers.telemetry.position as f64;
+            assert!(q.abs() <= 1.0 / 38.0 + 1e-5, "{truth}: {q}");
+            let turns = (truth - q) * 19.0;
+            assert!((turns - turns.round()).abs() < 1e-3, "{truth}: {q}");
+            // later steps keep the latched offset
+            s.step(1_000_000, 0.001, truth + 0.01, 0.0);
+            assert!((s.registers.telemetry.position as f64 - (q + 0.01)).abs() < 1e-4);
+        }
+    }
+
+    fn command_at(s: &mut SimServo, t: PositionTarget, at_ns: u64) {
+        s.on_frame(&frame(ServoCommand::Position(t)), at_ns);
+    }
+
+    /// PrepareCommand (bldc_servo_control.h): a NaN limit takes the configured
+    /// default, a negative one means none, 0 is a limit; with any limit the velocity
+    /// limit is capped at servo.max_velocity and the commanded velocity clamped to it.
+    #[test]
+    fn per_command_limits_resolve_as_the_firmware_prepares_them() {
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        for (k, v) in [("servo.default_velocity_limit", 5.0), ("servo.default_accel_limit", 10.0), ("servo.max_velocity", 8.0), ("servo.default_timeout_s", 10.0)] {
+            s.registers.config.insert(k.into(), v);
+        }
+        s.step(0, 0.001, 0.0, 0.0);
+        let rev = |r: f64| r * std::f64::consts::TAU;
+        // NaN limits on the wire: the defaults
+        command_at(&mut s, PositionTarget { position_rad: Some(rev(1.0)), ..Default::default() }, 1);
+        s.step(1_000_000, 0.001, 0.0, 0.0);
+        assert_eq!((s.prepared.velocity_limit, s.prepared.accel_limit), (Some(5.0), Some(10.0)));
+        // negative: no limit, and the velocity limit is then... none at all
+        command_at(&mut s, PositionTarget { position_rad: Some(rev(1.0)), velocity_limit_rad_s: Some(-1.0), accel_limit_rad_s2: Some(-1.0), ..Default::default() }, 2_000_000);
+        s.step(2_000_000, 0.001, 0.0, 0.0);
+        assert_eq!((s.prepared.velocity_limit, s.prepared.accel_limit), (None, None));
+        // with no velocity limit the setpoint jumps to the target
+        assert!((s.setpoint_pos - 1.0).abs() < 1e-5, "{}", s.setpoint_pos);
+        // only an acceleration limit: the velocity limit is servo.max_velocity; above it: capped
+        command_at(&mut s, PositionTarget { position_rad: Some(0.0), velocity_limit_rad_s: Some(-1.0), accel_limit_rad_s2: Some(rev(3.0)), ..Default::default() }, 3_000_000);
+        s.step(3_000_000, 0.001, 0.0, 0.0);
+        assert_eq!(s.prepared.velocity_limit, Some(8.0));
+        assert!((s.prepared.accel_limit.unwrap() - 3.0).abs() < 1e-4);
+        command_at(&mut s, PositionTarget { position_rad: Some(0.0), velocity_rad_s: Some(rev(20.0)), velocity_limit_rad_s: Some(rev(50.0)), ..Default::default() }, 4_000_000);
+        s.step(4_000_000, 0.001, 0.0, 0.0);
+        assert_eq!(s.prepared.velocity_limit, Some(8.0));
+        // the commanded velocity clamped to the limit
+        assert!((s.prepared.velocity - 8.0).abs() < 1e-4, "{:?}", s.prepared);
+        // 0 is a real limit: the setpoint does not move
+        command_at(&mut s, PositionTarget { position_rad: Some(rev(0.5)), velocity_limit_rad_s: Some(0.0), ..Default::default() }, 5_000_000);
+        // (the setpoint first decelerates from its last velocity within the acceleration limit)
+        for k in 0..1000 {
+            s.step(5_000_000 + k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        let before = s.setpoint_pos;
+        for k in 1000..1100 {
+            s.step(5_000_000 + k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        assert_eq!(s.prepared.velocity_limit, Some(0.0));
+        assert!((s.setpoint_pos - before).abs() < 1e-9, "{} → {}", before, s.setpoint_pos);
+    }
+
+    /// A stop position with a velocity or acceleration limit is fault 45
+    /// (kStopPositionDeprecated); without limits the setpoint is held at the stop.
+    #[test]
+    fn a_stop_position_holds_the_setpoint_and_with_a_limit_faults_45() {
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        s.registers.config.insert("servo.default_timeout_s".into(), 10.0);
+        s.step(0, 0.001, 0.0, 0.0);
+        let p0 = s.registers.telemetry.position as f64;
+        // velocity mode (no position) towards a stop 0.01 rev away, no limits
+        let mut f = frame(ServoCommand::Position(PositionTarget { velocity_rad_s: Some(-std::f64::consts::TAU), ..Default::default() }));
+        // (quad-can never sends a stop position: write it into the frame with the protocol crate)
+        let mut cmd = moteus_protocol::command::PositionCommand::new();
+        cmd.position = Some(f32::NAN);
+        cmd.velocity = Some(-1.0);
+        cmd.stop_position = Some((p0 + 0.01) as f32);
+        cmd.velocity_limit = Some(-1.0);
+        cmd.accel_limit = Some(-1.0);
+        let mut fmt = moteus_protocol::command::PositionFormat::default();
+        fmt.stop_position = moteus_protocol::Resolution::Float;
+        fmt.velocity_limit = moteus_protocol::Resolution::Float;
+        fmt.accel_limit = moteus_protocol::Resolution::Float;
+        let arb = f.arbitration_id;
+        f = quad_can::CanFdFrame::new();
+        f.arbitration_id = arb;
+        cmd.serialize(&mut f, &fmt);
+        s.on_frame(&f, 1);
+        let mut x = 0.0;
+        for k in 0..200 {
+            s.step(1_000_000 + k * 1_000_000, 0.001, x, 0.0);
+            x = s.registers.telemetry.position as f64 - s.offset_rev;
+        }
+        // the velocity's sign was turned towards the stop, and the setpoint stops there
+        assert!((s.setpoint_pos - (p0 + 0.01)).abs() < 1e-6, "{} vs {}", s.setpoint_pos, p0 + 0.01);
+        assert_eq!(s.registers.telemetry.mode, Mode::Position);
+        // the same with a velocity limit: fault 45
+        cmd.velocity_limit = Some(2.0);
+        let mut g = quad_can::CanFdFrame::new();
+        g.arbitration_id = arb;
+        cmd.serialize(&mut g, &fmt);
+        s.on_frame(&g, 300_000_000);
+        s.step(300_000_000, 0.001, x, 0.0);
+        assert_eq!((s.registers.telemetry.mode, s.registers.telemetry.fault), (Mode::Fault, codes::STOP_POSITION_DEPRECATED));
+        assert_eq!(s.torque_nm, 0.0);
     }
 }
 

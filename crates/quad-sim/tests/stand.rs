@@ -40,10 +40,20 @@ fn hold(q: &[[f64; 3]; 4]) -> Vec<ServoCommand> {
     v
 }
 
+/// The simulated robot in lockstep, homed as a controller homes it: the servos
+/// power up knowing their outputs only modulo a rotor turn (as moteus does), so
+/// each is re-zeroed (`d cfg-set-output`) to the pose the world starts in.
 fn lockstep(setup: WorldSetup) -> Lockstep {
     let m = model();
     let (sim, net) = Sim::new(&m, &setup, mounts(&servo_map()), ActuatorParams::default(), SimConfig::default());
-    Lockstep::new(sim, net, LIMITS, 2_500_000).unwrap()
+    let mut ls = Lockstep::new(sim, net, LIMITS, 2_500_000).unwrap();
+    ls.cycle(&[ServoCommand::Query; 12]).unwrap();
+    let specs: Vec<_> = ls.bus.servos().to_vec();
+    for (spec, mount) in specs.iter().zip(ls.sim.mounts.clone()) {
+        let rev = spec.units.rad_to_turns(setup.initial_q[mount.leg][mount.joint]);
+        quad_can::diagnostic::command(&mut ls.bus.transport, spec.address, &format!("d cfg-set-output {rev}"), 50_000_000).unwrap();
+    }
+    ls
 }
 
 #[test]
@@ -284,4 +294,28 @@ fn on_tilted_ground_it_stands_tilted() {
     // and the IMU sees gravity tilted by the slope
     let a = ls.sim.imu().unwrap().accel_mps2;
     assert!((a.x.atan2(a.z).abs() - tilt).abs() < 0.03, "{a:?}");
+}
+
+/// Skipping homing fails here as on the robot: after power-up the servos read
+/// their outputs off by whole rotor turns (1/19 rev), so holding "the standing
+/// pose" from those readings holds some other pose.
+#[test]
+fn without_homing_the_readings_are_off_by_whole_rotor_turns() {
+    let m = model();
+    let q = stand_q(&m);
+    let setup = WorldSetup { chassis_height: 0.252, initial_q: q, ..Default::default() };
+    let (sim, net) = Sim::new(&m, &setup, mounts(&servo_map()), ActuatorParams::default(), SimConfig::default());
+    let mut ls = Lockstep::new(sim, net, LIMITS, 2_500_000).unwrap();
+    ls.cycle(&[ServoCommand::Query; 12]).unwrap();
+    let turn_rad = std::f64::consts::TAU / 19.0;
+    let mut off = 0;
+    for (h, mount) in ls.bus.health().iter().zip(ls.sim.mounts.clone()) {
+        let read = h.last.unwrap().0.position_rad;
+        let d = (read - q[mount.leg][mount.joint]) / turn_rad;
+        assert!((d - d.round()).abs() < 1e-3, "off by a whole number of turns: {d}");
+        off += usize::from(d.round() != 0.0);
+        // and within half a rotor turn at the output, as latched
+        assert!(read.abs() <= turn_rad / 2.0 + 1e-4, "{read}");
+    }
+    assert!(off >= 6, "most joints of the standing pose lie beyond half a rotor turn: {off} of 12 read off");
 }

@@ -8,10 +8,15 @@
 //!   resting pose, with where the configuration then puts the foot, to check
 //!   with a ruler;
 //! - **direction**: the torque the servo holds the jogged pose with, through the
-//!   configured direction, must have the sign of the gravity torque the model
-//!   predicts there (the chassis level on the stand; quad-dyn's inverse
-//!   dynamics, Eq. 5–6): a wrong direction flips it. Where gravity is too small
-//!   to tell, the foot's predicted motion is printed to check by eye.
+//!   configured direction, must match the gravity torque the model predicts at
+//!   the pose the leg reads (the chassis level on the stand; quad-dyn's inverse
+//!   dynamics, Eq. 5–6): a wrong direction puts the model at the mirrored pose.
+//!   Where gravity is too small to tell, the foot's predicted motion is printed
+//!   and the operator confirms it (a prompt, or `--yes`), or the jog fails.
+//!
+//! On the stand the leg's servos must have been re-zeroed since power-up (home
+//! state 2: homing, then lifted onto the stand powered); before that a reading
+//! is right only modulo one rotor turn, and nothing moves.
 //!
 //! The leg's other two servos are only queried. Every command carries the
 //! servo watchdog; any fault, a missing reply, a signal or an error ends the
@@ -21,7 +26,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use nalgebra::Vector3;
-use quad_can::{CommandLimits, JointUnits, Mode, PositionTarget, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, ServoState, Transport};
+use quad_can::protocol::{HomeState, decode_home_state, encode_home_state_query};
+use quad_can::{CanFdFrame, CommandLimits, JointUnits, Mode, PositionTarget, QueryResolutions, ServoAddress, ServoBus, ServoCommand, ServoSpec, ServoState, Transport};
 use quad_config::{JOINTS_PER_LEG, RobotConfig};
 use quad_control::ControlParams;
 use quad_dyn::InverseDynamics;
@@ -37,8 +43,10 @@ const RANGE_GUARD_RAD: f64 = 0.05;
 const REACHED_RAD: f64 = 0.02;
 /// Below this predicted gravity torque the held torque says nothing of the direction.
 const GRAVITY_TELLS_NM: f64 = 0.4;
-/// The held torque counts (for or against) from this share of the predicted one.
-const GRAVITY_SHARE: f64 = 0.3;
+/// The held torque agrees with the model's gravity torque within this share of
+/// it plus [`FRICTION_NM`] (the masses are documented estimates; gear friction).
+const GRAVITY_SHARE: f64 = 0.5;
+const FRICTION_NM: f64 = 0.2;
 const PERIOD: Duration = Duration::from_millis(10);
 /// Replies are due this long after each frame.
 const REPLY_NS: u64 = 8_000_000;
@@ -61,6 +69,9 @@ pub struct JogOptions {
     /// legs folded), and the leg's readings must be the resting pose's, up to the
     /// encoder's whole-rotor-turn ambiguity that homing resolves.
     pub at_rest: bool,
+    /// The operator confirms, in advance, watching the foot move as printed: a
+    /// jog whose direction gravity cannot tell passes (otherwise it asks on a terminal, or fails).
+    pub yes: bool,
 }
 
 /// How far from a whole number of rotor turns (at the output) a reading at rest may be, rad.
@@ -104,11 +115,14 @@ pub fn check(cfg: &RobotConfig, opts: &JogOptions) -> Result<(), String> {
         return Err(format!("--hold {}: must be in [0.2, 10] s", opts.hold_s));
     }
     let map = cfg.servo_map();
-    if !map.entries().iter().any(|e| e.can_id == opts.can_id) {
-        let ids: Vec<String> = map.entries().iter().map(|e| e.can_id.to_string()).collect();
-        return Err(format!("--servo {}: not in the servo map of {} (its servos: {})", opts.can_id, cfg.file.display(), ids.join(", ")));
+    match map.entries().iter().filter(|e| e.can_id == opts.can_id).count() {
+        0 => {
+            let ids: Vec<String> = map.entries().iter().map(|e| e.can_id.to_string()).collect();
+            Err(format!("--servo {}: not in the servo map of {} (its servos: {})", opts.can_id, cfg.file.display(), ids.join(", ")))
+        }
+        1 => Ok(()),
+        _ => Err(format!("--servo {}: the servo map of {} has this id on more than one bus; give each servo its own id", opts.can_id, cfg.file.display())),
     }
-    Ok(())
 }
 
 pub fn jog(t: Box<dyn Transport + '_>, cfg: &RobotConfig, opts: JogOptions, as_json: bool) -> Result<(String, bool), String> {
@@ -139,7 +153,8 @@ pub fn jog(t: Box<dyn Transport + '_>, cfg: &RobotConfig, opts: JogOptions, as_j
             stopped = stopped || s[k].is_some_and(|s| s.mode == Mode::Stopped);
         }
     }
-    let mut report = result?;
+    let stop_note = if stopped { "the servo reports stopped" } else { "the servo did NOT report stopped after 5 stop frames: check it" };
+    let mut report = result.map_err(|e| format!("{e} ({stop_note})"))?;
     let text = report.as_object_mut().and_then(|o| o.remove("text")).and_then(|t| t.as_str().map(String::from)).unwrap_or_default();
     report["stopped"] = json!(stopped);
     let ok = report["ok"].as_bool().unwrap_or(false) && stopped;
@@ -176,12 +191,25 @@ fn run(
             return Err(format!("{what} is faulted ({f}); nothing was moved (clear it: `d stop`, or power-cycle)"));
         }
     }
+    // how each servo of the leg knows its output: before a re-zero, only modulo a rotor turn
+    let homes = home_states(bus, next)?;
     let names = ["shoulder", "upper", "lower"];
     if let Some(j) = (0..JOINTS_PER_LEG).find(|&j| !q0[j].is_finite()) {
         return Err(format!("{what}: the leg's {} servo (id {}) gave no position in 0.2 s; nothing was moved", names[j], bus.servos()[j].address.id));
     }
     let reading = q0[k];
-    if reading < b.lower_rad - b.margin_rad || reading > b.upper_rad + b.margin_rad {
+    if !opts.at_rest
+        && let Some(j) = (0..JOINTS_PER_LEG).find(|&j| homes[j] != HomeState::Output)
+    {
+        return Err(format!(
+            "{what}: the leg's {} servo (id {}) has not been re-zeroed since it powered up (home state {:?}): its reading is right only modulo one rotor turn, so its zero and range cannot be checked, nor the jog kept in range. Home the robot first (lying at rest: `quadd ctl home`), keep it powered, lift it onto the stand, then jog. Nothing was moved.",
+            names[j],
+            bus.servos()[j].address.id,
+            homes[j]
+        ));
+    }
+    // (at rest the range is checked modulo rotor turns, below)
+    if !opts.at_rest && (reading < b.lower_rad - b.margin_rad || reading > b.upper_rad + b.margin_rad) {
         return Err(format!(
             "{what} reads {reading:.3} rad through the configured direction, outside the URDF's range [{:.3}, {:.3}] rad: the configuration's `direction` for it, or the servo's output offset, is wrong (or the joint is past a stop). Nothing was moved.",
             b.lower_rad, b.upper_rad
@@ -214,7 +242,10 @@ fn run(
                 if v["ok"] == true { "ok" } else { "WRONG: the configured direction or the servo's output offset (`motor_position.output.offset`)" }
             ));
         }
-        return Ok(json!({ "servo": bus.servos()[k].address.id, "leg": l + 1, "at_rest": at_rest, "rotor_turn_rad": rotor_turn_rad, "tolerance_rad": AT_REST_TOLERANCE_RAD, "ok": ok, "text": text }));
+        text.push_str("\n  (a flipped `direction` shows here only for a joint whose resting angle is not near a whole number of rotor turns: not for the upper legs, which rest at 0; the stand jog checks those)");
+        return Ok(
+            json!({ "servo": bus.servos()[k].address.id, "leg": l + 1, "at_rest": at_rest, "home_states": homes.map(|h| format!("{h:?}")), "rotor_turn_rad": rotor_turn_rad, "tolerance_rad": AT_REST_TOLERANCE_RAD, "ok": ok, "text": text }),
+        );
     }
     let leg = &model.legs[l];
     let foot = |q: &[f64; 3]| leg.shoulder + leg.fk(&Vector3::from(*q));
@@ -228,6 +259,12 @@ fn run(
     } else {
         return Err(format!("{what}: at {reading:.3} rad a jog of {} rad either way leaves the range [{:.3}, {:.3}] rad; nothing was moved", opts.distance_rad, b.lower_rad, b.upper_rad));
     };
+    // a servo in position-timeout mode takes no command until a stop
+    if read(bus, k).is_some_and(|s| s.mode == Mode::Timeout) {
+        for _ in 0..3 {
+            exchange(bus, k, ServoCommand::Stop, next)?;
+        }
+    }
     let target = reading + sign * opts.distance_rad;
     let mut q_target = q0;
     q_target[k] = target;
@@ -306,14 +343,18 @@ fn run(
     let held = if held_torque.is_empty() { f64::NAN } else { held_torque.iter().sum::<f64>() / held_torque.len() as f64 };
     let verdict = if !held.is_finite() {
         "unknown"
-    } else if g.abs() < GRAVITY_TELLS_NM || held.abs() < GRAVITY_SHARE * g.abs() {
+    } else if g.abs() < GRAVITY_TELLS_NM {
         "unclear"
-    } else if held.signum() == g.signum() {
+    } else if (held - g).abs() <= GRAVITY_SHARE * g.abs() + FRICTION_NM {
         "agrees"
     } else {
+        // the wrong sign, or far from what the pose the configuration reads needs:
+        // a flipped direction puts the model at the mirrored pose
         "disagrees"
     };
-    let ok = reached && verdict != "disagrees";
+    // where gravity cannot tell, the operator's eye must: confirmed in advance (--yes), or asked
+    let confirmed = verdict == "agrees" || (verdict != "disagrees" && reached && (opts.yes || ask_operator(&foot_move, sign)));
+    let ok = reached && verdict != "disagrees" && confirmed;
     let cm = |v: f64| v * 100.0;
     let mut text = format!(
         "{what}\n  zero: reads {reading:.3} rad ({:.1}°) through direction {:+}, in the URDF's range [{:.3}, {:.3}]; the resting pose has it at {rest:.3} rad (Δ {:+.3} rad)\n  the configuration puts the leg's foot at ({:.3}, {:.3}, {:.3}) m from the chassis' origin (x forward, y left, z up): check it with a ruler\n  jog: {:+.3} rad at ≤ {} N·m, {JOG_VELOCITY_RAD_S} rad/s: moved {moved:+.3} rad (servo output {:+.4} rev), {}; back to {:.3} rad, {}\n  watch: + for this joint moves the foot ({:+.1}, {:+.1}, {:+.1}) cm (forward, left, up); this jog moved it that way{}\n  direction: held with {held:+.2} N·m where gravity needs {g:+.2} N·m: {}",
@@ -337,11 +378,19 @@ fn run(
         if sign < 0.0 { " reversed (− stayed in range)" } else { "" },
         match verdict {
             "agrees" => "the configured direction agrees",
-            "disagrees" => "OPPOSITE: the configured direction of this servo is wrong (flip `direction` for it in the configuration)",
+            "disagrees" =>
+                "DISAGREES: the pose the configuration reads needs other torque than the servo holds with — a wrong `direction` (flip it for this servo) or zero; or the URDF's masses far off",
             "unclear" => "too small here to tell: check the foot's motion by eye",
             _ => "no torque measured",
         }
     );
+    if verdict != "agrees" && verdict != "disagrees" {
+        text.push_str(if confirmed {
+            "\n  the foot's motion: confirmed by the operator"
+        } else {
+            "\n  the foot's motion: NOT confirmed (answer the prompt on a terminal, or pass --yes having watched it): this jog fails"
+        });
+    }
     if limit_codes > 0 {
         text.push_str(&format!("\n  note: the servo reported a limit code in {limit_codes} cycle(s) (limiting to the jog's torque or a servo-side bound)"));
     }
@@ -363,8 +412,54 @@ fn run(
         "held_torque_nm": held,
         "gravity_torque_nm": g,
         "direction_check": verdict,
+        "motion_confirmed": confirmed,
         "limit_code_cycles": limit_codes,
         "ok": ok,
         "text": text,
     }))
+}
+
+/// Each of the leg's servos' home state (register 0x00c), asked directly.
+fn home_states(bus: &mut ServoBus<Box<dyn Transport + '_>>, next: &mut Instant) -> Result<[HomeState; JOINTS_PER_LEG], String> {
+    let addrs: Vec<ServoAddress> = bus.servos().iter().map(|s| s.address).collect();
+    let mut out = [None; JOINTS_PER_LEG];
+    for _ in 0..5 {
+        for (j, a) in addrs.iter().enumerate() {
+            if out[j].is_some() {
+                continue;
+            }
+            let mut f = CanFdFrame::new();
+            encode_home_state_query(*a, &mut f);
+            bus.transport.send(&f).map_err(|e| e.to_string())?;
+            let deadline = bus.transport.now() + REPLY_NS;
+            while let Some(r) = bus.transport.receive(deadline).map_err(|e| e.to_string())? {
+                if let Some(h) = decode_home_state(&r, a.id) {
+                    out[j] = Some(h);
+                    break;
+                }
+            }
+        }
+        if out.iter().all(Option::is_some) {
+            break;
+        }
+        *next = Instant::now();
+    }
+    let mut homes = [HomeState::Relative; JOINTS_PER_LEG];
+    for j in 0..JOINTS_PER_LEG {
+        homes[j] = out[j].ok_or_else(|| format!("servo {} (bus {}) did not answer a query of its home state (register 0x00c); nothing was moved", addrs[j].id, addrs[j].bus))?;
+    }
+    Ok(homes)
+}
+
+/// On a terminal: did the foot move as printed? (Not a terminal: no.)
+fn ask_operator(foot_move: &Vector3<f64>, sign: f64) -> bool {
+    use std::io::{BufRead, IsTerminal, Write};
+    if !std::io::stdin().is_terminal() {
+        return false;
+    }
+    let m = foot_move * 100.0;
+    eprint!("Did the foot move about ({:+.1}, {:+.1}, {:+.1}) cm (forward, left, up){}, and back? [y/N] ", m.x, m.y, m.z, if sign < 0.0 { ", a − jog" } else { "" });
+    let _ = std::io::stderr().flush();
+    let mut line = String::new();
+    std::io::stdin().lock().read_line(&mut line).is_ok() && matches!(line.trim(), "y" | "Y" | "yes")
 }

@@ -149,6 +149,10 @@ const BUS_SHARE: f64 = 0.8;
 const SIT_ON_SIGNAL_S: f64 = 10.0;
 
 pub fn run(opts: RtOptions) -> Result<String, String> {
+    #[cfg(not(feature = "sim"))]
+    if matches!(opts.link, Link::Sim) {
+        return Err(crate::NO_SIM.into());
+    }
     let hardware = !matches!(opts.link, Link::Sim);
     // nothing that can move real servos runs on the built-in copy
     let cfg = crate::load_config(opts.config.as_deref(), !hardware)?;
@@ -626,8 +630,11 @@ impl Score {
         }
     }
 
-    /// The summary's `fell`, `fell_at` and `segments`.
+    /// The summary's `fell`, `fell_at` and `segments` (no truth, on hardware: null, null, none).
     fn summary(&self) -> (Value, Value, Value) {
+        if self.last.is_none() {
+            return (Value::Null, Value::Null, Value::Array(Vec::new()));
+        }
         (json!(self.fall.fell), json!(self.fall.fell_at), Value::Array(self.segments.iter().map(Segment::to_json).collect()))
     }
 }

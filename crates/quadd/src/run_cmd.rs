@@ -263,8 +263,8 @@ impl FallWatch {
 /// The simulated robot as a scenario's world sets it up: powered up in its
 /// resting pose (on its belly, the folded legs' feet on the ground), servos
 /// provisioned (the configuration's `conf set` applied) and checking every
-/// frame against the configured limits, a noisy IMU, the moteus power-up
-/// ambiguity, the world's friction, slope and payload.
+/// frame against the configured limits, a noisy IMU, the world's friction,
+/// slope and payload (the moteus power-up ambiguity is the servos' own).
 pub(crate) fn build_sim(cfg: &quad_config::RobotConfig, params: &ControlParams, model: &RobotModel, w: &crate::scenario::World) -> (Sim, quad_can::sim::SimNetwork) {
     let map = params.map;
     // the robot powers up in its resting pose: on its belly, the folded legs' feet on the ground
@@ -285,13 +285,8 @@ pub(crate) fn build_sim(cfg: &quad_config::RobotConfig, params: &ControlParams, 
     let (mut sim, net) = Sim::new(model, &setup, mounts(&map), ActuatorParams { peak_torque_nm: cfg.servo.max_torque_nm, ..Default::default() }, SimConfig { seed, ..Default::default() });
     // a real IMU is noisy: the estimator is scored with noise on (seeded, so runs stay bit-identical)
     sim.imu = quad_sim::imu::Imu::new(IMU_NOISE, seed);
-    // moteus powers up knowing its output only within ±1/38 rev (rotor encoder behind 19:1):
-    // each servo reads off by a whole 1/19 rev, or not, so homing has something to correct
-    // (the emulated servo models this itself once the fidelity issue lands)
-    for (i, s) in sim.servos.iter().enumerate() {
-        let k = (seed.wrapping_mul(0x9e37_79b9_7f4a_7c15).wrapping_add(i as u64).wrapping_mul(0x2545_f491_4f6c_dd1d) >> 61) % 3;
-        s.borrow_mut().offset_rev = (k as f64 - 1.0) / 19.0;
-    }
+    // (each emulated servo latches its power-up position as moteus does: the true
+    // angle wrapped into ±1/38 rev, so homing has whole 1/19 rev turns to correct)
     if let Some(kg) = w.payload_kg {
         sim.world.add_payload(kg);
     }

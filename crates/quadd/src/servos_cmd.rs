@@ -87,9 +87,14 @@ pub enum ServosCommand {
         #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
         hold: f64,
         /// Move nothing: the robot lies in its resting pose, as it powers up; check the
-        /// servo's leg's readings against that pose (zero and sign, up to whole rotor turns).
+        /// servo's leg's readings against that pose (zero, up to whole rotor turns; and
+        /// sign, for joints that do not rest near a whole rotor turn).
         #[arg(long)]
         at_rest: bool,
+        /// Having watched the foot move as printed: a jog whose direction gravity cannot
+        /// tell passes (without it, a terminal asks; anything else fails).
+        #[arg(long)]
+        yes: bool,
         #[arg(long)]
         json: bool,
         #[command(flatten)]
@@ -177,8 +182,8 @@ pub fn run(config: Option<&Path>, cmd: ServosCommand) -> Result<(String, bool), 
     let cfg = crate::load_config(config, false)?;
     match cmd {
         ServosCommand::Provision { dry_run, link } => provision(&mut link.open(&cfg)?, &cfg, dry_run),
-        ServosCommand::Jog { servo, rad, max_torque, hold, at_rest, json, link } => {
-            let opts = crate::jog::JogOptions { can_id: servo, distance_rad: rad, max_torque_nm: max_torque, hold_s: hold, at_rest };
+        ServosCommand::Jog { servo, rad, max_torque, hold, at_rest, yes, json, link } => {
+            let opts = crate::jog::JogOptions { can_id: servo, distance_rad: rad, max_torque_nm: max_torque, hold_s: hold, at_rest, yes };
             // (the options are checked before any device is opened)
             crate::jog::check(&cfg, &opts)?;
             crate::jog::jog(link.open(&cfg)?, &cfg, opts, json)

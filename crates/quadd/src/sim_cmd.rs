@@ -29,6 +29,11 @@ pub enum SimCommand {
         /// Chassis fixed in the air, legs free (bench testing).
         #[arg(long)]
         on_stand: bool,
+        /// The servos as homing leaves them (re-zeroed, home state 2), as after homing
+        /// the robot and lifting it onto the stand powered; otherwise they power up
+        /// knowing their outputs only modulo a rotor turn, as moteus does.
+        #[arg(long)]
+        homed: bool,
         /// Stop after this many seconds (default: run until interrupted).
         #[arg(long, allow_hyphen_values = true)]
         seconds: Option<f64>,
@@ -45,7 +50,7 @@ extern "C" fn on_signal(_: libc::c_int) {
 }
 
 pub fn run(config: Option<&Path>, cmd: SimCommand) -> Result<String, String> {
-    let SimCommand::Serve { link, on_stand, seconds, per_bus } = cmd;
+    let SimCommand::Serve { link, on_stand, homed, seconds, per_bus } = cmd;
     // validated before anything starts: a bad duration must not reach a thread
     let seconds = match seconds {
         Some(s) if !(s.is_finite() && s > 0.0 && s <= MAX_SERVE_S) => return Err(format!("--seconds {s}: must be a duration in (0, {MAX_SERVE_S}] s")),
@@ -78,6 +83,11 @@ pub fn run(config: Option<&Path>, cmd: SimCommand) -> Result<String, String> {
         let (params, model) = quad_control::ControlParams::new(&cfg, &urdf).map_err(|e| e.to_string())?;
         crate::run_cmd::build_sim(&cfg, &params, &model, &crate::scenario::World::default()).0
     };
+    if homed {
+        for s in &sim.servos {
+            s.borrow_mut().rezero_to_truth();
+        }
+    }
     let buses = cfg.servo_map().buses();
     let mut ptys = Vec::new();
     for _ in 0..if per_bus { buses.len() } else { 1 } {
