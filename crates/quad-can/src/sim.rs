@@ -200,6 +200,18 @@ impl SimNetwork {
 
     fn deliver_to_devices(&mut self, li: usize, frame: &CanFdFrame, at: Nanos) {
         let dest = (frame.arbitration_id & 0x7f) as u8;
+        if dest == crate::server::BROADCAST_ID {
+            // every device on the bus takes a broadcast (mjlib micro_server.cc), each replying if asked
+            let ids: Vec<u8> = self.lines[li].devices.iter().map(|d| d.id()).collect();
+            for id in ids {
+                self.deliver_to(li, frame, at, id);
+            }
+            return;
+        }
+        self.deliver_to(li, frame, at, dest);
+    }
+
+    fn deliver_to(&mut self, li: usize, frame: &CanFdFrame, at: Nanos, dest: u8) {
         let fault = self.lines[li].faults.iter().find(|(i, _)| *i == dest).map(|f| f.1).unwrap_or_default();
         if fault.absent {
             self.stats.unanswered += 1;

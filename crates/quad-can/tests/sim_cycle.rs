@@ -160,8 +160,12 @@ fn diagnostic_channel_configures_a_servo() {
     let e = command(&mut net, a, "conf get no.such.field", 50_000_000).unwrap_err();
     assert!(matches!(e, DiagnosticError::Refused { .. }), "{e}");
     // a long line crosses several frames
-    let long = format!("conf set {} 1.5", "x.".repeat(40) + "y");
+    let long = format!("conf set servo.pid_position.kp 1.5{}", "0".repeat(80));
     assert_eq!(command(&mut net, a, &long, 50_000_000).unwrap(), "");
+    assert_eq!(command(&mut net, a, "conf get servo.pid_position.kp", 50_000_000).unwrap(), "1.500000");
+    // as the firmware: an unknown group or field is refused
+    let e = command(&mut net, a, &format!("conf set {} 1.5", "x.".repeat(40) + "y"), 50_000_000).unwrap_err();
+    assert!(matches!(&e, DiagnosticError::Refused { answer, .. } if answer == "ERR unknown group"), "{e}");
     // an absent servo times out, and says so
     net.set_fault(1, 11, Fault { absent: true, ..Default::default() });
     let e = command(&mut net, ServoAddress { bus: 1, id: 11 }, "conf write", 20_000_000).unwrap_err();

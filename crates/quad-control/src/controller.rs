@@ -6,7 +6,9 @@
 //! ([`Controller::handle`]); a request not allowed in the current state is
 //! refused with a reason and nothing of it is done.
 //!
-//! Homing: all servos stopped first; then the knees are driven slowly at low
+//! Homing: all servos stopped first, their servo-side position limits cleared
+//! (`servopos.position_min/max` nan: the firmware holds a setpoint at them, so
+//! a previous homing's bounds would stop a knee short of its stop); then the knees are driven slowly at low
 //! torque into their folded hard stops (moteus reports limit code 102 when it
 //! limits to the commanded maximum torque); the other joints stay stopped in
 //! the resting pose the robot powers up in (the ground presses the shoulders
@@ -120,9 +122,13 @@ enum Phase {
         next: usize,
         hold: LegAngles,
     },
+    /// `clear`: before the knees move, the servo-side limits set to NaN (none), or the
+    /// firmware would hold a knee's setpoint at the last homing's bound short of its
+    /// stop; otherwise, after the re-zero, set from the URDF's bounds.
     ServoLimits {
         next: usize,
         hold: LegAngles,
+        clear: bool,
     },
     Hold {
         q: LegAngles,
@@ -798,7 +804,7 @@ impl Controller {
             Phase::None => Ok([Cmd::Stop; SERVOS]),
             Phase::StopAll { since } => {
                 if secs(t, since) >= self.p.homing.servos_stopped_s {
-                    self.phase = Phase::Knees { since: t, at_stop_since: [None; LEGS], hold: self.measured_angles() };
+                    self.phase = Phase::ServoLimits { next: 0, hold: self.measured_angles(), clear: true };
                     return self.run_state(input, t, dt, diag);
                 }
                 Ok([Cmd::Stop; SERVOS])
@@ -829,15 +835,19 @@ impl Controller {
                 }
                 Ok(self.homing_commands(&hold))
             }
-            Phase::Rezero { next, hold } | Phase::ServoLimits { next, hold } => {
+            Phase::Rezero { next, hold } | Phase::ServoLimits { next, hold, .. } => {
                 let rezero = matches!(self.phase, Phase::Rezero { .. });
+                let clear = matches!(self.phase, Phase::ServoLimits { clear: true, .. });
                 if let Some((seq, sent)) = self.diag_waiting {
                     match input.diag_ack {
                         Some(a) if a.seq == seq && a.ok => {
                             self.diag_waiting = None;
                             let n = next + 1;
                             self.phase = match (rezero, n) {
-                                (true, SERVOS) => Phase::ServoLimits { next: 0, hold: self.reference_angles() },
+                                // limits cleared: the knees go into their stops from where the servos are
+                                (false, n) if clear && n == 2 * SERVOS => Phase::Knees { since: t, at_stop_since: [None; LEGS], hold: self.measured_angles() },
+                                (false, n) if clear => Phase::ServoLimits { next: n, hold, clear },
+                                (true, SERVOS) => Phase::ServoLimits { next: 0, hold: self.reference_angles(), clear: false },
                                 (true, n) => {
                                     // once re-zeroed, a joint holds at its reference
                                     let mut hold = hold;
@@ -850,7 +860,7 @@ impl Controller {
                                     self.state = State::Folded;
                                     Phase::Hold { q: self.measured_angles() }
                                 }
-                                (false, n) => Phase::ServoLimits { next: n, hold },
+                                (false, n) => Phase::ServoLimits { next: n, hold, clear: false },
                             };
                         }
                         ack => {
@@ -861,10 +871,13 @@ impl Controller {
                         }
                     }
                 } else {
-                    *diag = Some(self.diag_request(rezero, next));
+                    *diag = Some(self.diag_request(rezero, clear, next));
                     self.diag_waiting = Some((self.diag_seq, t));
                 }
                 match self.phase {
+                    // (clearing: every servo still stopped; cleared: the knees start this cycle)
+                    Phase::ServoLimits { clear: true, .. } => Ok([Cmd::Stop; SERVOS]),
+                    Phase::Knees { hold, .. } => Ok(self.homing_commands(&hold)),
                     Phase::Rezero { hold, .. } | Phase::ServoLimits { hold, .. } => Ok(self.homing_commands(&hold)),
                     // homed: folded for this cycle, holding (a pending stand starts next cycle)
                     Phase::Hold { q } => Ok(self.hold_commands(&q)),
@@ -974,7 +987,7 @@ impl Controller {
         q
     }
 
-    fn diag_request(&mut self, rezero: bool, next: usize) -> DiagRequest {
+    fn diag_request(&mut self, rezero: bool, clear: bool, next: usize) -> DiagRequest {
         self.diag_seq = self.diag_seq.wrapping_add(1);
         let servo = ServoId::new(if rezero { next } else { next / 2 }).unwrap_or_default();
         let e = self.p.map.get(servo);
@@ -986,7 +999,8 @@ impl Controller {
         } else {
             let b = &self.p.bounds[servo.index()];
             let (a, c) = (turns(b.lower_rad), turns(b.upper_rad));
-            if next.is_multiple_of(2) { DiagAction::ConfSet { key: ConfKey::PositionMin, value: a.min(c) } } else { DiagAction::ConfSet { key: ConfKey::PositionMax, value: a.max(c) } }
+            let (lo, hi) = if clear { (f64::NAN, f64::NAN) } else { (a.min(c), a.max(c)) };
+            if next.is_multiple_of(2) { DiagAction::ConfSet { key: ConfKey::PositionMin, value: lo } } else { DiagAction::ConfSet { key: ConfKey::PositionMax, value: hi } }
         };
         DiagRequest { seq: self.diag_seq, servo, action }
     }

@@ -164,6 +164,8 @@ impl DiagRequest {
     pub fn write_line(&self, out: &mut impl fmt::Write) -> fmt::Result {
         match self.action {
             DiagAction::SetOutput { position_rev } => write!(out, "d cfg-set-output {position_rev:.6}"),
+            // (moteus' console reads `nan` as no limit)
+            DiagAction::ConfSet { key, value } if value.is_nan() => write!(out, "conf set {} nan", key.path()),
             DiagAction::ConfSet { key, value } => write!(out, "conf set {} {value:.6}", key.path()),
         }
     }

@@ -95,12 +95,22 @@ fn stand_homes_then_stands_up_and_sit_returns_to_idle() {
         }
     }
     assert_eq!(states, vec![State::Idle, State::Homing, State::Folded, State::StandingUp, State::Standing]);
-    assert_eq!(steps[..6], [Step::StopAll, Step::Knees, Step::Rezero, Step::ServoLimits, Step::None, Step::FootMove]);
+    assert_eq!(steps[..7], [Step::StopAll, Step::ServoLimits, Step::Knees, Step::Rezero, Step::ServoLimits, Step::None, Step::FootMove]);
     assert!(c.homed());
-    // homing's requests: 12 re-zeroes, then each servo's lower and upper position limit
-    assert_eq!(p.diag_log.len(), 36);
+    // homing's requests: each servo's position limits cleared (the firmware would hold a knee
+    // at a previous homing's bound short of its stop), 12 re-zeroes, then each servo's
+    // lower and upper position limit
+    assert_eq!(p.diag_log.len(), 60);
+    for (k, d) in p.diag_log[..24].iter().enumerate() {
+        let DiagAction::ConfSet { key, value } = d.action else { panic!("request {k}: {d:?}") };
+        assert!(value.is_nan() && d.servo.index() == k / 2 && key == if k % 2 == 0 { ConfKey::PositionMin } else { ConfKey::PositionMax }, "request {k}: {d:?}");
+        let mut line = String::new();
+        d.write_line(&mut line).unwrap();
+        assert!(line.ends_with(" nan"), "{line}");
+    }
+    let log = &p.diag_log[24..];
     let params = c.params().clone();
-    for (k, d) in p.diag_log.iter().enumerate() {
+    for (k, d) in log.iter().enumerate() {
         let e = params.map.get(d.servo);
         match (k, d.action) {
             (0..12, DiagAction::SetOutput { position_rev }) => {
@@ -119,7 +129,7 @@ fn stand_homes_then_stands_up_and_sit_returns_to_idle() {
         }
     }
     // the same values from the configuration's own numbers (turns), not the code's formula
-    let rev = |k: usize| match p.diag_log[k].action {
+    let rev = |k: usize| match log[k].action {
         DiagAction::SetOutput { position_rev } | DiagAction::ConfSet { value: position_rev, .. } => position_rev,
     };
     assert!((rev(0) - 0.056).abs() < 1e-9, "servo 11: the resting shoulder, 0.056 turn: {}", rev(0));

@@ -104,10 +104,11 @@ pub struct EmulatedServo {
     pub command: PositionRegisters,
     /// Values set with `conf set` (as moteus stores them: by name).
     pub config: BTreeMap<String, f64>,
-    /// `d cfg-set-output X` received and not yet applied by the plant.
-    pub pending_output_set: Option<f64>,
-    /// `conf write` count (flash writes).
+    /// A re-zero received and not yet applied by the plant.
+    pub pending_rezero: Option<Rezero>,
+    /// `conf write` count (flash writes), and what the last one stored (`conf load` restores it).
     pub config_writes: u32,
+    stored: Option<BTreeMap<String, f64>>,
     diag_in: Vec<u8>,
     diag_out: Vec<u8>,
     /// Dropping the rest of an overlong console line.
@@ -120,9 +121,10 @@ impl EmulatedServo {
             id,
             telemetry: Telemetry::default(),
             command: PositionRegisters::default(),
-            config: BTreeMap::new(),
-            pending_output_set: None,
+            config: CONFIG.iter().map(|&(k, _, v)| (k.to_string(), if k == "id.id" { id as f64 } else { v })).collect(),
+            pending_rezero: None,
             config_writes: 0,
+            stored: None,
             diag_in: Vec::new(),
             diag_out: Vec::new(),
             diag_skip: false,
@@ -178,6 +180,9 @@ impl EmulatedServo {
             0x027 => c.watchdog_timeout = v,
             0x028 => c.velocity_limit = v,
             0x029 => c.accel_limit = v,
+            // set output nearest / exact (moteus_controller.cc): act at once, whatever the mode
+            0x130 => self.pending_rezero = Some(Rezero::Nearest(v as f64)),
+            0x131 => self.pending_rezero = Some(Rezero::Exact(v as f64)),
             _ => {}
         }
     }
@@ -253,37 +258,85 @@ impl EmulatedServo {
 
     fn diagnostic_line(&mut self, line: &str) -> String {
         let words: Vec<&str> = line.split_whitespace().collect();
+        let number = |v: &str| v.parse::<f64>().ok().filter(|v| v.is_finite());
         match words.as_slice() {
-            ["conf", "set", key, value] => match parse_conf_value(value) {
-                Some(v) => {
+            // mjlib's persistent_config.cc: the group first, then the field
+            ["conf", "set", key, value] => match (conf_entry(key), parse_conf_value(value)) {
+                (Err(e), _) => e.into(),
+                (Ok(_), None) => "ERR error setting\r\n".into(),
+                (Ok(kind), Some(v)) => {
+                    let v = if kind == ConfKind::Int { v.trunc() } else { v };
                     self.config.insert(key.to_string(), v);
                     "OK\r\n".into()
                 }
-                None => format!("ERR invalid value '{value}'\r\n"),
             },
-            ["conf", "get", key] => match self.config.get(*key) {
-                Some(v) => format!("{}\r\n", fmt_conf(*v)),
-                None => "ERR unknown field\r\n".into(),
+            ["conf", "get", key] => match conf_entry(key) {
+                Err(e) if e.contains("group") => e.into(),
+                Err(_) => "ERR error reading\r\n".into(),
+                Ok(kind) => format!("{}\r\n", fmt_conf(self.config.get(*key).copied().unwrap_or(f64::NAN), kind)),
             },
+            ["conf", "enumerate", rest @ ..] if rest.len() <= 1 => {
+                let group = rest.first().copied();
+                if let Some(g) = group
+                    && !CONFIG.iter().any(|(k, _, _)| k.split('.').next() == Some(g))
+                {
+                    return "ERR unknown group\r\n".into();
+                }
+                let mut out = String::new();
+                for &(k, kind, _) in CONFIG.iter().filter(|(k, _, _)| group.is_none_or(|g| k.split('.').next() == Some(g))) {
+                    out.push_str(&format!("{k} {}\r\n", fmt_conf(self.config.get(k).copied().unwrap_or(f64::NAN), kind)));
+                }
+                out + "OK\r\n"
+            }
+            ["conf", "list"] => {
+                let mut groups: Vec<&str> = CONFIG.iter().filter_map(|(k, _, _)| k.split('.').next()).collect();
+                groups.dedup();
+                groups.iter().map(|g| format!("{g}\r\n")).collect::<String>() + "OK\r\n"
+            }
             ["conf", "write"] => {
                 self.config_writes += 1;
+                self.stored = Some(self.config.clone());
                 "OK\r\n".into()
             }
-            ["d", "cfg-set-output", value] => match value.parse::<f64>() {
-                Ok(v) if v.is_finite() => {
-                    self.pending_output_set = Some(v);
+            ["conf", "load"] => {
+                if let Some(c) = &self.stored {
+                    self.config = c.clone();
+                }
+                "OK\r\n".into()
+            }
+            ["conf", "default"] => {
+                let id = self.id;
+                self.config = CONFIG.iter().map(|&(k, _, v)| (k.to_string(), if k == "id.id" { id as f64 } else { v })).collect();
+                "OK\r\n".into()
+            }
+            ["conf", ..] => "ERR unknown subcommand\r\n".into(),
+            // board_debug.cc: cfg-set-output edits motor_position.output.offset, then applies nearest
+            ["d", "cfg-set-output", rest @ ..] if rest.len() <= 1 => match rest.first().map_or(Some(0.0), |v| number(v)) {
+                Some(v) => {
+                    self.pending_rezero = Some(Rezero::CfgSetOutput(v));
                     "OK\r\n".into()
                 }
-                _ => format!("ERR invalid value '{value}'\r\n"),
+                None => "ERR invalid value\r\n".into(),
+            },
+            ["d", "exact" | "index", value] => match number(value) {
+                Some(v) => {
+                    self.pending_rezero = Some(Rezero::Exact(v));
+                    "OK\r\n".into()
+                }
+                None => "ERR missing index value\r\n".into(),
+            },
+            ["d", "exact" | "index"] => "ERR missing index value\r\n".into(),
+            ["d", "nearest" | "rezero", rest @ ..] if rest.len() <= 1 => match rest.first().map_or(Some(0.0), |v| number(v)) {
+                Some(v) => {
+                    self.pending_rezero = Some(Rezero::Nearest(v));
+                    "OK\r\n".into()
+                }
+                None => "ERR invalid value\r\n".into(),
             },
             ["d", "stop"] => {
                 // as a stop command: stopped mode, faults cleared
                 self.telemetry.mode = Mode::Stopped;
                 self.telemetry.fault = 0;
-                "OK\r\n".into()
-            }
-            ["d", "rezero"] => {
-                self.pending_output_set = Some(0.0);
                 "OK\r\n".into()
             }
             // telemetry streaming is not emulated; acknowledging is what a quiet servo does
@@ -294,13 +347,73 @@ impl EmulatedServo {
     }
 }
 
+/// A re-zero of the output position (board_debug.cc, moteus_controller.cc).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rezero {
+    /// `d exact X`, register 0x131: the output reads X now.
+    Exact(f64),
+    /// `d nearest [X]`, `d rezero [X]`, register 0x130: the output reads the value
+    /// nearest X among those one rotor turn apart that its encoder allows.
+    Nearest(f64),
+    /// `d cfg-set-output [X]`: `motor_position.output.offset` set so that the output
+    /// reads X, then nearest X (so it reads X, and does again after a power-up).
+    CfgSetOutput(f64),
+}
+
+/// How a configuration value prints (`conf get`, `conf enumerate`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConfKind {
+    Float,
+    Int,
+}
+
+/// The configuration the emulated moteus has: the keys the emulation uses and
+/// the ones clients ask for, with the emulation's defaults (the robot's
+/// control gains; the firmware's for the rest). Anything else is refused as
+/// the firmware refuses an unknown group or field.
+pub const CONFIG: &[(&str, ConfKind, f64)] = &[
+    ("id.id", ConfKind::Int, 1.0),
+    ("can.prefix", ConfKind::Int, 0.0),
+    ("servo.pid_position.kp", ConfKind::Float, 150.0),
+    ("servo.pid_position.ki", ConfKind::Float, 0.0),
+    ("servo.pid_position.kd", ConfKind::Float, 10.0),
+    ("servo.pid_position.ilimit", ConfKind::Float, 0.0),
+    ("servo.max_velocity", ConfKind::Float, 10.0),
+    ("servo.default_velocity_limit", ConfKind::Float, f64::NAN),
+    ("servo.default_accel_limit", ConfKind::Float, f64::NAN),
+    ("servo.default_timeout_s", ConfKind::Float, 0.1),
+    ("servo.timeout_max_torque_Nm", ConfKind::Float, 5.0),
+    ("servo.timeout_mode", ConfKind::Int, 12.0),
+    ("servo.max_voltage", ConfKind::Float, 54.0),
+    ("servo.max_current_A", ConfKind::Float, 100.0),
+    ("servo.enable_motor_temperature", ConfKind::Int, 0.0),
+    ("servopos.position_min", ConfKind::Float, f64::NAN),
+    ("servopos.position_max", ConfKind::Float, f64::NAN),
+    ("motor_position.rotor_to_output_ratio", ConfKind::Float, 1.0 / 19.0),
+    ("motor_position.output.sign", ConfKind::Int, 1.0),
+    ("motor_position.output.offset", ConfKind::Float, 0.0),
+];
+
+/// A key's kind, or the firmware's refusal: an unknown group, or an unknown field in a known one.
+fn conf_entry(key: &str) -> Result<ConfKind, &'static str> {
+    if let Some(&(_, kind, _)) = CONFIG.iter().find(|(k, _, _)| *k == key) {
+        return Ok(kind);
+    }
+    let group = key.split('.').next().unwrap_or("");
+    if CONFIG.iter().any(|(k, _, _)| k.split('.').next() == Some(group)) { Err("ERR error setting\r\n") } else { Err("ERR unknown group\r\n") }
+}
+
 fn parse_conf_value(v: &str) -> Option<f64> {
     if v.eq_ignore_ascii_case("nan") { Some(f64::NAN) } else { v.parse().ok() }
 }
 
-fn fmt_conf(v: f64) -> String {
-    // as moteus prints floats: six decimals
-    if v.is_nan() { "nan".into() } else { format!("{v:.6}") }
+fn fmt_conf(v: f64, kind: ConfKind) -> String {
+    // as moteus prints them: floats with six decimals, integers as integers
+    match kind {
+        _ if v.is_nan() => "nan".into(),
+        ConfKind::Int => format!("{}", v as i64),
+        ConfKind::Float => format!("{v:.6}"),
+    }
 }
 
 /// A servo whose output follows its position command at once: a stand-in
@@ -346,6 +459,48 @@ mod tests {
         f.arbitration_id = moteus_protocol::calculate_arbitration_id(0, id as i8, 0, false);
         f.size = moteus_protocol::diagnostic::write_client_to_server(1, text, &mut f.data);
         f
+    }
+
+    fn ask(s: &mut EmulatedServo, line: &str) -> String {
+        s.diag_out.clear();
+        let mut fx = FrameEffects::default();
+        s.receive(&console_frame(s.id, format!("{line}\n").as_bytes()), &mut fx);
+        String::from_utf8_lossy(&s.diag_out).into_owned()
+    }
+
+    /// mjlib's persistent_config.cc, as moteus answers: `conf set` of an unknown
+    /// group or field is refused; `conf get` answers the value alone; `conf
+    /// enumerate` lists `key value` lines and OK; write, load and default.
+    #[test]
+    fn the_configuration_console_answers_as_the_firmware_does() {
+        let mut s = EmulatedServo::new(11);
+        assert_eq!(ask(&mut s, "conf set nosuch.key 1"), "ERR unknown group\r\n");
+        assert_eq!(ask(&mut s, "conf set servo.no_such_field 1"), "ERR error setting\r\n");
+        assert_eq!(ask(&mut s, "conf set servo.pid_position.kp abc"), "ERR error setting\r\n");
+        assert_eq!(ask(&mut s, "conf get nosuch.key"), "ERR unknown group\r\n");
+        assert_eq!(ask(&mut s, "conf get servo.no_such_field"), "ERR error reading\r\n");
+        assert_eq!(ask(&mut s, "conf set servo.pid_position.kp 3.5"), "OK\r\n");
+        assert_eq!(ask(&mut s, "conf get servo.pid_position.kp"), "3.500000\r\n");
+        assert_eq!(ask(&mut s, "conf get id.id"), "11\r\n");
+        assert_eq!(ask(&mut s, "conf get servopos.position_min"), "nan\r\n");
+        let e = ask(&mut s, "conf enumerate");
+        assert!(e.ends_with("OK\r\n") && e.contains("servo.pid_position.kp 3.500000\r\n") && e.contains("id.id 11\r\n"), "{e}");
+        assert_eq!(e.lines().count(), CONFIG.len() + 1);
+        assert!(ask(&mut s, "conf enumerate servopos").starts_with("servopos.position_min nan\r\n"));
+        assert_eq!(ask(&mut s, "conf enumerate nosuch"), "ERR unknown group\r\n");
+        assert_eq!(ask(&mut s, "conf frobnicate"), "ERR unknown subcommand\r\n");
+        // write stores, load restores, default resets
+        ask(&mut s, "conf write");
+        ask(&mut s, "conf set servo.pid_position.kp 9");
+        assert_eq!(ask(&mut s, "conf load"), "OK\r\n");
+        assert_eq!(ask(&mut s, "conf get servo.pid_position.kp"), "3.500000\r\n");
+        ask(&mut s, "conf default");
+        assert_eq!(ask(&mut s, "conf get servo.pid_position.kp"), "150.000000\r\n");
+        assert_eq!(ask(&mut s, "conf get id.id"), "11\r\n");
+        // (every enumerated line is one `conf set` takes back: what --restore-config sends)
+        for line in ask(&mut s, "conf enumerate").lines().filter(|l| *l != "OK") {
+            assert_eq!(ask(&mut s, &format!("conf set {line}")), "OK\r\n", "{line}");
+        }
     }
 
     #[test]

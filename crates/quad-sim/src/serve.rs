@@ -166,12 +166,16 @@ fn answer(sim: &mut Sim, bus: Option<u8>, rx: &mut Vec<u8>, stats: &mut ServeSta
                 // step): the command acts from the next step, and the watchdog counts
                 // on the same clock as the physics that checks it
                 let now = sim.now();
-                let servo = sim.mounts.iter().position(|m| m.address.id == dest && bus.is_none_or(|b| m.address.bus == b)).map(|i| sim.servos[i].clone());
-                if let Some(s) = servo
-                    && let Some(reply) = s.borrow_mut().on_frame(&frame, now)
-                {
-                    stats.replies += 1;
-                    out.push_str(&format_rcv(&reply, checksum));
+                // (a broadcast reaches every servo this port serves, each replying if asked)
+                let broadcast = dest == quad_can::server::BROADCAST_ID;
+                for (m, s) in sim.mounts.iter().zip(&sim.servos) {
+                    if (m.address.id == dest || broadcast)
+                        && bus.is_none_or(|b| m.address.bus == b)
+                        && let Some(reply) = s.borrow_mut().on_frame(&frame, now)
+                    {
+                        stats.replies += 1;
+                        out.push_str(&format_rcv(&reply, checksum));
+                    }
                 }
             }
             Ok(HostLine::Other) => out.push_str(&finish_line("OK".into(), checksum)),

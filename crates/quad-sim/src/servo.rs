@@ -241,6 +241,38 @@ impl SimServo {
         self.registers.id
     }
 
+    /// A re-zero as the firmware does it (board_debug.cc, motor_position.h): the
+    /// reading shifts, the true output does not; the setpoint shifts with it.
+    fn rezero(&mut self, r: crate::moteus::Rezero) {
+        use crate::moteus::Rezero;
+        let reading = self.registers.telemetry.position as f64;
+        let true_pos = reading - self.offset_rev;
+        let turn = conf(&self.registers, "motor_position.rotor_to_output_ratio", 1.0 / 19.0).abs();
+        let sign = conf(&self.registers, "motor_position.output.sign", 1.0).signum();
+        let offset = conf(&self.registers, "motor_position.output.offset", 0.0);
+        // what the rotor's encoder knows (the output modulo a rotor turn) plus the
+        // configured offset; nearest x among the readings whole rotor turns from it
+        let nearest = |x: f64, base: f64| base + ((x - base) / turn).round() * turn;
+        let new_reading = match r {
+            Rezero::Exact(x) => x,
+            Rezero::Nearest(x) => nearest(x, true_pos + offset * sign),
+            Rezero::CfgSetOutput(x) => {
+                // offset 0, nearest x, then the offset takes the rest of the error
+                let without = nearest(x, true_pos);
+                self.registers.config.insert("motor_position.output.offset".into(), (x - without) * sign);
+                x
+            }
+        };
+        let d = new_reading - reading;
+        self.offset_rev = new_reading - true_pos;
+        self.registers.telemetry.position = new_reading as f32;
+        self.setpoint_pos += d;
+        if let Some(t) = self.target.as_mut() {
+            *t += d;
+        }
+        self.registers.telemetry.home_state = 2;
+    }
+
     /// As homing leaves a servo: its output re-zeroed to the true angle (plus
     /// `motor_position.output.offset`), home state 2 — the robot homed, kept
     /// powered and lifted onto the stand (`quadd sim serve --homed`). Powered up
@@ -282,13 +314,8 @@ impl SimServo {
             self.pending = Some((now_ns, self.registers.command, mode));
             self.registers.command = before;
         }
-        if let Some(x) = self.registers.pending_output_set.take() {
-            // d cfg-set-output: the current output now reads x
-            let true_pos = self.registers.telemetry.position as f64 - self.offset_rev;
-            self.offset_rev = x - true_pos;
-            self.registers.telemetry.position = x as f32;
-            self.registers.telemetry.home_state = 2;
-            self.setpoint_pos = x;
+        if let Some(r) = self.registers.pending_rezero.take() {
+            self.rezero(r);
         }
         req.map(|r| self.registers.reply(&r))
     }
@@ -719,6 +746,60 @@ mod tests {
         s.step(2_000_000, 0.001, 0.1234567, 0.0);
         assert!((s.registers.telemetry.position as f64 - 0.099).abs() < 1e-5);
         assert_eq!(s.registers.telemetry.home_state, 2);
+    }
+
+    fn console(s: &mut SimServo, text: &str, at_ns: u64) {
+        let mut f = quad_can::CanFdFrame::new();
+        f.arbitration_id = 0x000b;
+        let line = format!("{text}\n");
+        f.size = moteus_protocol::diagnostic::write_client_to_server(1, line.as_bytes(), &mut f.data);
+        s.on_frame(&f, at_ns);
+    }
+
+    /// board_debug.cc and moteus_controller.cc: `d exact X` and register 0x131 make
+    /// the output read X; `d nearest [X]`, `d rezero [X]` and register 0x130 the
+    /// reading nearest X that the rotor's encoder (plus the configured offset) allows; `d
+    /// cfg-set-output X` edits `motor_position.output.offset` so the output reads X.
+    /// Each leaves home state 2; none moves the true output.
+    #[test]
+    fn re_zeroes_act_as_the_firmware_s() {
+        let truth = 0.1234567;
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        s.step(0, 0.001, truth, 0.0);
+        let read = |s: &SimServo| s.registers.telemetry.position as f64;
+        assert_eq!(s.registers.telemetry.home_state, 1);
+        console(&mut s, "d nearest 0.12", 1);
+        assert!((read(&s) - truth).abs() < 1e-5, "nearest: the true angle, the turn homing picks: {}", read(&s));
+        assert_eq!(s.registers.telemetry.home_state, 2);
+        console(&mut s, "d exact 0.51", 2);
+        assert!((read(&s) - 0.51).abs() < 1e-6);
+        // register 0x130 (set output nearest) in a frame of its own, no mode written
+        let mut f = quad_can::CanFdFrame::new();
+        f.arbitration_id = 0x000b;
+        {
+            let mut w = moteus_protocol::WriteCanData::new(&mut f);
+            w.write_u8(0x0c | 0x01); // write, one float register
+            w.write_varuint(0x130);
+            w.write_f32(0.0);
+        }
+        s.on_frame(&f, 3);
+        let turn = 1.0 / 19.0;
+        assert!((read(&s) - (truth - 2.0 * turn)).abs() < 1e-5, "the encoder's reading nearest 0 (exact's fraction gone): {}", read(&s));
+        console(&mut s, "d rezero", 4);
+        assert!(read(&s).abs() <= turn / 2.0 + 1e-6);
+        console(&mut s, "d cfg-set-output 0.3", 5);
+        assert!((read(&s) - 0.3).abs() < 1e-5);
+        let offset = s.registers.config["motor_position.output.offset"];
+        assert!(offset.abs() <= turn / 2.0 + 1e-6 && offset != 0.0, "{offset}");
+        // the true output never moved; a later step reads it through the new zero
+        s.step(1_000_000, 0.001, truth, 0.0);
+        assert!((read(&s) - 0.3).abs() < 1e-5);
+        // after a power cycle with that offset stored: 0.3 again, up to whole rotor turns
+        let mut p = SimServo::new(11, ActuatorParams::default());
+        p.registers.config.insert("motor_position.output.offset".into(), offset);
+        p.step(0, 0.001, truth, 0.0);
+        let k = (read(&p) - 0.3) / turn;
+        assert!((k - k.round()).abs() < 1e-3, "{}", read(&p));
     }
 
     /// moteus latches its output position at power-up modulo one rotor turn

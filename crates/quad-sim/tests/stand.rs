@@ -319,3 +319,36 @@ fn without_homing_the_readings_are_off_by_whole_rotor_turns() {
     }
     assert!(off >= 6, "most joints of the standing pose lie beyond half a rotor turn: {off} of 12 read off");
 }
+
+/// mjlib's micro_server.cc: every servo on a bus takes a frame sent to the
+/// broadcast id 0x7f, so one broadcast stop stops them all.
+#[test]
+fn a_broadcast_stop_stops_every_servo_on_the_bus() {
+    let m = model();
+    let q = stand_q(&m);
+    let mut ls = lockstep(WorldSetup { chassis_height: 0.252, initial_q: q, ..Default::default() });
+    for _ in 0..40 {
+        ls.cycle(&hold(&q)).unwrap();
+    }
+    assert!(ls.bus.health().iter().all(|h| h.last.unwrap().0.mode == Mode::Position));
+    // one stop frame per bus, to 0x7f, asking no reply
+    for bus in 1..=4u8 {
+        let mut f = quad_can::CanFdFrame::new();
+        quad_can::protocol::encode(
+            quad_can::ServoAddress { bus, id: quad_can::server::BROADCAST_ID },
+            &ServoCommand::Stop,
+            &quad_can::JointUnits::new(1),
+            &Default::default(),
+            &moteus_protocol::query::QueryFormat::default(),
+            &mut f,
+        );
+        f.arbitration_id &= !0x8000;
+        quad_can::Transport::send(&mut ls.bus.transport, &f).unwrap();
+    }
+    // the next cycle only queries: every servo reports stopped
+    ls.cycle(&[ServoCommand::Query; 12]).unwrap();
+    ls.cycle(&[ServoCommand::Query; 12]).unwrap();
+    for (i, h) in ls.bus.health().iter().enumerate() {
+        assert_eq!(h.last.unwrap().0.mode, Mode::Stopped, "servo {i}");
+    }
+}
