@@ -7,9 +7,11 @@ Needs `pip install moteus==1.1.1` (CI makes a venv). Exits non-zero on failure.
 The pty is not a USB fdcanusb, so the library speaks CRC-checked lines.
 """
 import asyncio
+import json
 import math
 import subprocess
 import sys
+import tempfile
 
 import moteus
 
@@ -55,14 +57,55 @@ async def main(path):
     print(f"servo 13 servo.pid_position.kp = {kp}")
     assert abs(float(kp) - 150.0) < 1e-6, kp
 
-    for c in ctl.values():
-        await c.set_stop()
+    # set output nearest (register 0x130): the reading nearest 0 that the encoder allows
+    await ctl[13].set_output_nearest(position=0.0)
+    r = await ctl[13].query()
+    pos = r.values[moteus.Register.POSITION]
+    print(f"servo 13 after set_output_nearest(0): {pos:.4f} rev")
+    assert abs(pos) <= 1.0 / 38.0 + 1e-3, pos
+    # set output exact (register 0x131)
+    await ctl[13].set_output_exact(position=0.125)
+    r = await ctl[13].query()
+    assert abs(r.values[moteus.Register.POSITION] - 0.125) < 1e-3, r
+
+    # a broadcast stop (id 0x7f) stops every servo on the bus
+    for i in ids:
+        await ctl[i].set_position(position=math.nan, velocity=0.0, watchdog_timeout=2.0, query=False)
+    for i in ids:
+        assert (await ctl[i].query()).values[moteus.Register.MODE] == 10
+    await moteus.Controller(id=0x7f, transport=transport).set_stop(query=False)
+    for i in ids:
+        mode = (await ctl[i].query()).values[moteus.Register.MODE]
+        assert mode == 0, f"{i}: stopped by the broadcast, got mode {mode}"
+    print("broadcast stop: ok")
     print("moteus library: ok")
+
+
+def tool(path, *args):
+    """moteus_tool on servo 11; its output."""
+    r = subprocess.run([sys.executable, "-m", "moteus.moteus_tool", "--fdcanusb", path, "-t", "11", *args],
+                       capture_output=True, text=True, timeout=60)
+    if r.returncode != 0:
+        raise SystemExit(f"moteus_tool {' '.join(args)} failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
+    return r.stdout
 
 
 if __name__ == "__main__":
     path = sys.argv[1]
     asyncio.run(main(path))
     # mjbots' own command-line tool
-    subprocess.run([sys.executable, "-m", "moteus.moteus_tool", "--fdcanusb", path, "-t", "11", "--stop"], check=True, timeout=30)
+    tool(path, "--stop")
+    info = json.loads(tool(path, "--info"))
+    print(f"moteus_tool --info: {info}")
+    assert info["git_hash"].startswith("717561642d73696d"), info  # "quad-sim" in hex
+    dump = tool(path, "--dump-config")
+    assert "servo.pid_position.kp 150.000000" in dump and "id.id 11" in dump, dump
+    with tempfile.NamedTemporaryFile("w", suffix=".cfg", delete=False) as f:
+        f.write(dump.replace("servo.pid_position.kd 10.000000", "servo.pid_position.kd 9.500000"))
+    tool(path, "--restore-config", f.name)
+    assert "servo.pid_position.kd 9.500000" in tool(path, "--dump-config"), "restored"
+    tool(path, "--zero-offset")
+    after = tool(path, "--dump-config")
+    offset = [l for l in after.splitlines() if l.startswith("motor_position.output.offset ")]
+    assert offset and abs(float(offset[0].split()[1])) <= 1.0 / 38.0 + 1e-6, offset
     print("moteus_tool: ok")

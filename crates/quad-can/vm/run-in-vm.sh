@@ -132,6 +132,11 @@ for inc in ${QUAD_VM_INCLUDE:-}; do
   if [ -f "$inc" ] && [ -x "$inc" ]; then put_with_libs "$inc"; fi
 done
 for m in $MODULES; do cp "$MODDIR/$m.ko" "$R/lib/modules/$m.ko"; done
+# Debug builds carry ~100 MB of debug info each, which the guest keeps in RAM (the
+# initramfs): strip it from the copies (symbols stay, so backtraces name functions).
+if command -v strip > /dev/null; then
+  find "$R" -type f -size +1M -exec sh -c 'head -c 4 "$1" | grep -q "ELF" && strip --strip-debug "$1" 2> /dev/null || true' _ {} \;
+fi
 printf '127.0.0.1 localhost\n::1 localhost ip6-localhost\n' >"$R/etc/hosts"
 printf 'root:x:0:0:root:/root:/bin/sh\n' >"$R/etc/passwd"
 printf 'root:x:0:\n' >"$R/etc/group"

@@ -235,8 +235,11 @@ impl EmulatedServo {
         while let Some(pos) = self.diag_in.iter().position(|&b| b == b'\n') {
             let line: Vec<u8> = self.diag_in.drain(..=pos).collect();
             let text = String::from_utf8_lossy(&line).trim().to_string();
-            let response = self.diagnostic_line(&text);
-            self.push_out(response.as_bytes());
+            let response = match telemetry_line(self.id, &text) {
+                Some(bytes) => bytes,
+                None => self.diagnostic_line(&text).into_bytes(),
+            };
+            self.push_out(&response);
         }
         // no newline within a console line's length: drop it, say so
         if self.diag_in.len() > MAX_CONSOLE_LINE {
@@ -341,10 +344,98 @@ impl EmulatedServo {
             }
             // telemetry streaming is not emulated; acknowledging is what a quiet servo does
             ["tel", "stop"] => "OK\r\n".into(),
+            ["tel", "fmt", name, "0" | "1"] if TELEMETRY.contains(name) => "OK\r\n".into(),
+            ["tel", "list"] => TELEMETRY.iter().map(|n| format!("{n}\r\n")).collect::<String>() + "OK\r\n",
+            ["tel", ..] => "ERR unknown name\r\n".into(),
             [] => String::new(),
             _ => "ERR unknown command\r\n".into(),
         }
     }
+}
+
+/// The telemetry records the emulated servo answers `tel schema` / `tel get` for:
+/// what `moteus_tool --info` reads.
+const TELEMETRY: [&str; 2] = ["firmware", "git"];
+
+/// `tel schema NAME` and `tel get NAME`, answered in mjlib's telemetry format (a
+/// text announce line, then a little-endian u32 length and the binary schema or
+/// record; moteus' Python reader, reader.py, reads them back): `firmware`
+/// (version, serial number, model) and `git` (hash, dirty, timestamp), values
+/// that say this is the emulation. None: not a telemetry request this answers.
+fn telemetry_line(id: u8, line: &str) -> Option<Vec<u8>> {
+    let words: Vec<&str> = line.split_whitespace().collect();
+    let (what, name) = match words.as_slice() {
+        ["tel", w @ ("schema" | "get"), n] if TELEMETRY.contains(n) => (*w, *n),
+        _ => return None,
+    };
+    fn varuint(out: &mut Vec<u8>, mut v: u64) {
+        loop {
+            let b = (v & 0x7f) as u8;
+            v >>= 7;
+            if v == 0 {
+                out.push(b);
+                return;
+            }
+            out.push(b | 0x80);
+        }
+    }
+    // mjlib telemetry type numbers: 2 bool, 4 fixed uint (size), 16 object, 19 fixed array (n, type)
+    enum T {
+        U8,
+        U32,
+        U64,
+        Bool,
+        Array(u64, &'static T),
+    }
+    fn ty(out: &mut Vec<u8>, t: &T) {
+        match t {
+            T::U8 => out.extend([4, 1]),
+            T::U32 => out.extend([4, 4]),
+            T::U64 => out.extend([4, 8]),
+            T::Bool => out.push(2),
+            T::Array(n, e) => {
+                out.push(19);
+                varuint(out, *n);
+                ty(out, e);
+            }
+        }
+    }
+    let fields: &[(&str, T)] = match name {
+        "firmware" => &[("version", T::U32), ("serial_number", T::Array(3, &T::U32)), ("model", T::U32), ("family", T::U8)],
+        _ => &[("hash", T::Array(20, &T::U8)), ("dirty", T::Bool), ("timestamp", T::U64)],
+    };
+    let mut body = Vec::new();
+    if what == "schema" {
+        body.extend([16, 0]);
+        for (n, t) in fields {
+            body.push(0);
+            varuint(&mut body, n.len() as u64);
+            body.extend(n.as_bytes());
+            body.push(0);
+            ty(&mut body, t);
+            body.push(0);
+        }
+        // the final field ends the object
+        body.extend([0, 0, 0, 0, 0]);
+    } else if name == "firmware" {
+        // version 0x00000107; serial "QUAD", "EMUL", the CAN id; model 0 (no real board)
+        body.extend(0x0000_0107u32.to_le_bytes());
+        for w in [u32::from_le_bytes(*b"QUAD"), u32::from_le_bytes(*b"EMUL"), id as u32] {
+            body.extend(w.to_le_bytes());
+        }
+        body.extend(0u32.to_le_bytes());
+        body.push(0);
+    } else {
+        let mut hash = [0u8; 20];
+        hash[..17].copy_from_slice(b"quad-sim-emulated");
+        body.extend(hash);
+        body.push(0);
+        body.extend(0u64.to_le_bytes());
+    }
+    let mut out = format!("{} {name}\r\n", if what == "schema" { "schema" } else { "emit" }).into_bytes();
+    out.extend((body.len() as u32).to_le_bytes());
+    out.extend(body);
+    Some(out)
 }
 
 /// A re-zero of the output position (board_debug.cc, moteus_controller.cc).
