@@ -71,9 +71,12 @@ async def main(path):
     # a broadcast stop (id 0x7f) stops every servo on the bus
     for i in ids:
         await ctl[i].set_position(position=math.nan, velocity=0.0, watchdog_timeout=2.0, query=False)
+    await asyncio.sleep(0.05)
     for i in ids:
         assert (await ctl[i].query()).values[moteus.Register.MODE] == 10
     await moteus.Controller(id=0x7f, transport=transport).set_stop(query=False)
+    # (a command acts from the servo's next control step)
+    await asyncio.sleep(0.05)
     for i in ids:
         mode = (await ctl[i].query()).values[moteus.Register.MODE]
         assert mode == 0, f"{i}: stopped by the broadcast, got mode {mode}"
