@@ -63,7 +63,7 @@ pub fn parse_everything(data: &[u8]) {
         let _ = moteus_protocol::diagnostic::parse_server_to_client(f.payload(), 1);
         f.arbitration_id = (f.arbitration_id & !0x7f) | 11;
         if let Some(req) = parse_request(&f, 11) {
-            let _ = encode_reply(11, &req, |reg| reg as f32 * 0.37 - 3.0, &mut console);
+            let _ = encode_reply(11, &req, |reg| (reg % 7 != 3).then_some(reg as f32 * 0.37 - 3.0), &[(0, 2)], &mut console);
         }
     }
     // reply routing in the scheduler

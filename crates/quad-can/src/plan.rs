@@ -95,7 +95,7 @@ pub fn plan(servos: &[ServoAddress], frames: &CycleFrames, rates: BitRates, turn
                 0x00a | 0x00e => 30.0,
                 _ => 0.0,
             };
-            let reply = encode_reply(a.id, &req, value, &mut Vec::new());
+            let reply = encode_reply(a.id, &req, |reg| Some(value(reg)), &[], &mut Vec::new());
             let c = fd_frame_bits(frame.arbitration_id, frame.payload(), true).nanos(&rates);
             let r = fd_frame_bits(reply.arbitration_id, reply.payload(), true).nanos(&rates);
             cycle_ns = cycle_ns.saturating_add(c).saturating_add(r).saturating_add(turnaround_ns);

@@ -6,9 +6,14 @@
 //! does and what a read returns; the bus planner sizes replies with it.
 
 use moteus_protocol::{
-    CLIENT_POLL_SERVER, CanFdFrame, REPLY_FLOAT, REPLY_INT8, REPLY_INT16, REPLY_INT32, Resolution, SERVER_TO_CLIENT, Subframe, SubframeType, Value, WriteCanData, calculate_arbitration_id,
-    parse_arbitration_id, parse_frame, scaling,
+    CLIENT_POLL_SERVER, CanFdFrame, READ_ERROR, REPLY_FLOAT, REPLY_INT8, REPLY_INT16, REPLY_INT32, Resolution, SERVER_TO_CLIENT, Subframe, SubframeType, Value, WRITE_ERROR, WriteCanData,
+    calculate_arbitration_id, parse_arbitration_id, parse_frame, scaling,
 };
+
+/// mjlib's multiplex error codes in read/write error subframes (micro_server.h):
+/// the register is unknown, or known but the value cannot be written.
+pub const ERROR_UNKNOWN_REGISTER: u32 = 1;
+pub const ERROR_NOT_WRITEABLE: u32 = 2;
 
 /// The broadcast id: every servo on the bus takes the frame.
 pub const BROADCAST_ID: u8 = 0x7f;
@@ -63,9 +68,11 @@ pub fn register_scaling(reg: u16) -> &'static moteus_protocol::Scaling {
     }
 }
 
-/// Registers carried as plain integers at every resolution (mode, trajectory complete, home state, fault).
+/// Registers carried as plain integers at every resolution (mode, trajectory
+/// complete, home state, fault; model, firmware version, register map version,
+/// multiplex id, serial number).
 fn integer_register(reg: u16) -> bool {
-    matches!(reg, 0x000 | 0x00b | 0x00c | 0x00f)
+    matches!(reg, 0x000 | 0x00b | 0x00c | 0x00f | 0x100..=0x102 | 0x110 | 0x120..=0x122)
 }
 
 fn value_f32(v: &Value, reg: u16) -> f32 {
@@ -119,19 +126,33 @@ pub fn parse_request(frame: &CanFdFrame, own_id: u8) -> Option<ServerRequest<'_>
     Some(req)
 }
 
-/// Encodes the reply of servo `own_id` to `req`: every read register's value from
-/// `read`, then, for a poll, up to its length of `console_out` (drained).
-pub fn encode_reply(own_id: u8, req: &ServerRequest<'_>, read: impl Fn(u16) -> f32, console_out: &mut Vec<u8>) -> CanFdFrame {
+/// Encodes the reply of servo `own_id` to `req`: a write error for each of
+/// `write_errors` (register, code), every read register's value from `read` (a
+/// read error for one it does not have: None), then, for a poll, up to its
+/// length of `console_out` (drained).
+pub fn encode_reply(own_id: u8, req: &ServerRequest<'_>, read: impl Fn(u16) -> Option<f32>, write_errors: &[(u16, u32)], console_out: &mut Vec<u8>) -> CanFdFrame {
     let mut reply = CanFdFrame::new();
     reply.arbitration_id = calculate_arbitration_id(own_id as i8, req.source, req.prefix, false);
     reply.channel = req.channel;
     let mut w = WriteCanData::new(&mut reply);
+    for &(reg, code) in write_errors {
+        w.write_u8(WRITE_ERROR);
+        w.write_varuint(reg as u32);
+        w.write_varuint(code);
+    }
     let reads = req.reads();
     let mut i = 0;
     while i < reads.len() {
         let (start, res) = reads[i];
+        if read(start).is_none() {
+            w.write_u8(READ_ERROR);
+            w.write_varuint(start as u32);
+            w.write_varuint(ERROR_UNKNOWN_REGISTER);
+            i += 1;
+            continue;
+        }
         let mut count = 1;
-        while i + count < reads.len() && reads[i + count].1 == res && reads[i + count].0 as u32 == start as u32 + count as u32 {
+        while i + count < reads.len() && reads[i + count].1 == res && reads[i + count].0 as u32 == start as u32 + count as u32 && read(reads[i + count].0).is_some() {
             count += 1;
         }
         let base = match res {
@@ -150,7 +171,7 @@ pub fn encode_reply(own_id: u8, req: &ServerRequest<'_>, read: impl Fn(u16) -> f
         for k in 0..count {
             // (registers come from the wire: no overflow even for nonsense)
             let reg = start.wrapping_add(k as u16);
-            let v = read(reg);
+            let v = read(reg).unwrap_or(f32::NAN);
             if integer_register(reg) { w.write_int(v as i32, res) } else { w.write_mapped(v, register_scaling(reg), res) }
         }
         i += count;
@@ -209,7 +230,7 @@ mod tests {
             0x00f => 0.0,
             _ => 0.0,
         };
-        let reply = encode_reply(21, &r, values, &mut Vec::new());
+        let reply = encode_reply(21, &r, |reg| Some(values(reg)), &[], &mut Vec::new());
         let (id, s) = decode_reply(&reply, &JointUnits::new(1), &QueryResolutions::default()).unwrap();
         assert_eq!(id, 21);
         assert_eq!(s.mode, moteus_protocol::Mode::Position);

@@ -24,6 +24,8 @@ pub struct PositionRegisters {
     pub watchdog_timeout: f32,
     pub velocity_limit: f32,
     pub accel_limit: f32,
+    /// Register 0x02b: scales `servo.pid_position.ilimit`.
+    pub ilimit_scale: f32,
 }
 
 impl Default for PositionRegisters {
@@ -42,6 +44,7 @@ impl Default for PositionRegisters {
             watchdog_timeout: 0.0,
             velocity_limit: f32::NAN,
             accel_limit: f32::NAN,
+            ilimit_scale: 1.0,
         }
     }
 }
@@ -113,6 +116,8 @@ pub struct EmulatedServo {
     diag_out: Vec<u8>,
     /// Dropping the rest of an overlong console line.
     diag_skip: bool,
+    /// The last frame's write errors (register, code), for its reply.
+    write_errors: Vec<(u16, u32)>,
 }
 
 impl EmulatedServo {
@@ -128,20 +133,32 @@ impl EmulatedServo {
             diag_in: Vec::new(),
             diag_out: Vec::new(),
             diag_skip: false,
+            write_errors: Vec::with_capacity(4),
         }
     }
 
-    fn read_register(&self, reg: u16) -> f32 {
+    /// A register's value, or None for one the firmware does not have (a read error).
+    fn read_register(&self, reg: u16) -> Option<f32> {
         let t = &self.telemetry;
         let c = &self.command;
-        match reg {
+        let motor_temperature = self.config.get("servo.enable_motor_temperature").is_some_and(|&v| v != 0.0);
+        Some(match reg {
             0x000 => t.mode as u8 as f32,
             0x001 => t.position,
             0x002 => t.velocity,
             0x003 => t.torque,
             0x004 => t.q_current,
             0x005 => t.d_current,
-            0x00a => t.motor_temperature,
+            // (no motor thermistor configured: the firmware reads 0)
+            0x00a => {
+                if motor_temperature {
+                    t.motor_temperature
+                } else {
+                    0.0
+                }
+            }
+            0x006 => t.position,
+            0x007 => (t.q_current * t.voltage).abs(),
             0x00b => t.trajectory_complete as u8 as f32,
             0x00c => t.home_state as f32,
             0x00d => t.voltage,
@@ -157,15 +174,26 @@ impl EmulatedServo {
             0x027 => c.watchdog_timeout,
             0x028 => c.velocity_limit,
             0x029 => c.accel_limit,
-            _ => 0.0,
-        }
+            0x02b => c.ilimit_scale,
+            // model, firmware version, register map version (what this emulates), id, serial number
+            0x100 => 0.0,
+            0x101 => 0x0107 as f32,
+            0x102 => 5.0,
+            0x110 => self.id as f32,
+            0x120 => SERIAL[0] as f32,
+            0x121 => SERIAL[1] as f32,
+            0x122 => self.id as f32,
+            _ => return None,
+        })
     }
 
-    fn write_register(&mut self, reg: u16, v: f32, effects: &mut FrameEffects) {
+    /// One register write; Err(code) for a write error in the reply.
+    fn write_register(&mut self, reg: u16, v: f32, effects: &mut FrameEffects) -> Result<(), u32> {
         let c = &mut self.command;
         match reg {
             0x000 => {
-                let mode = Mode::try_from(v as u8).unwrap_or(Mode::Stopped);
+                // a mode the firmware does not have is a write error, not a stop (moteus_controller.cc)
+                let mode = Mode::try_from(v as u8).ok().filter(|_| v >= 0.0 && v.fract() == 0.0).ok_or(quad_can::server::ERROR_NOT_WRITEABLE)?;
                 // A mode write starts a new command: unspecified registers take their defaults.
                 *c = PositionRegisters::default();
                 effects.commanded_mode = Some(mode);
@@ -180,11 +208,13 @@ impl EmulatedServo {
             0x027 => c.watchdog_timeout = v,
             0x028 => c.velocity_limit = v,
             0x029 => c.accel_limit = v,
+            0x02b => c.ilimit_scale = v,
             // set output nearest / exact (moteus_controller.cc): act at once, whatever the mode
             0x130 => self.pending_rezero = Some(Rezero::Nearest(v as f64)),
             0x131 => self.pending_rezero = Some(Rezero::Exact(v as f64)),
-            _ => {}
+            _ => return Err(quad_can::server::ERROR_UNKNOWN_REGISTER),
         }
+        Ok(())
     }
 
     /// Handles one frame addressed to this servo and returns the reply, if the
@@ -203,12 +233,24 @@ impl EmulatedServo {
             self.diag_in.extend_from_slice(data);
             self.process_diagnostic();
         }
-        // the mode write first (it resets the other command registers), then the rest in order
+        // the mode write first (it resets the other command registers), then the rest in
+        // order; a frame without a (valid) mode write leaves the command registers alone
+        // (moteus_controller.cc), though set-output writes still act
+        self.write_errors.clear();
+        let mut mode_ok = false;
         if let Some(&(r, v)) = req.writes().iter().find(|(r, _)| *r == 0) {
-            self.write_register(r, v, effects);
+            match self.write_register(r, v, effects) {
+                Ok(()) => mode_ok = true,
+                Err(code) => self.write_errors.push((r, code)),
+            }
         }
         for &(r, v) in req.writes().iter().filter(|(r, _)| *r != 0) {
-            self.write_register(r, v, effects);
+            if !mode_ok && (0x020..=0x02f).contains(&r) {
+                continue;
+            }
+            if let Err(code) = self.write_register(r, v, effects) {
+                self.write_errors.push((r, code));
+            }
         }
         req.reply.then_some(req)
     }
@@ -216,7 +258,7 @@ impl EmulatedServo {
     /// Encodes the reply to a request from the current registers.
     pub fn reply(&mut self, req: &ServerRequest<'_>) -> CanFdFrame {
         let mut out = std::mem::take(&mut self.diag_out);
-        let frame = encode_reply(self.id, req, |reg| self.read_register(reg), &mut out);
+        let frame = encode_reply(self.id, req, |reg| self.read_register(reg), &self.write_errors, &mut out);
         self.diag_out = out;
         frame
     }
@@ -270,6 +312,10 @@ impl EmulatedServo {
                 (Ok(kind), Some(v)) => {
                     let v = if kind == ConfKind::Int { v.trunc() } else { v };
                     self.config.insert(key.to_string(), v);
+                    // the encoder's configuration changed under a running control loop: fault 41
+                    if key.starts_with("motor_position.") && !matches!(self.telemetry.mode, Mode::Stopped | Mode::Fault) {
+                        (self.telemetry.mode, self.telemetry.fault) = (Mode::Fault, 41);
+                    }
                     "OK\r\n".into()
                 }
             },
@@ -353,6 +399,10 @@ impl EmulatedServo {
     }
 }
 
+/// The emulated servos' serial number, its last word the CAN id ("QU", "AD": small
+/// enough that the register file's f32 carries it exactly).
+const SERIAL: [u32; 2] = [0x5155, 0x4144];
+
 /// The telemetry records the emulated servo answers `tel schema` / `tel get` for:
 /// what `moteus_tool --info` reads.
 const TELEMETRY: [&str; 2] = ["firmware", "git"];
@@ -418,9 +468,9 @@ fn telemetry_line(id: u8, line: &str) -> Option<Vec<u8>> {
         // the final field ends the object
         body.extend([0, 0, 0, 0, 0]);
     } else if name == "firmware" {
-        // version 0x00000107; serial "QUAD", "EMUL", the CAN id; model 0 (no real board)
+        // version 0x00000107; the serial number; model 0 (no real board)
         body.extend(0x0000_0107u32.to_le_bytes());
-        for w in [u32::from_le_bytes(*b"QUAD"), u32::from_le_bytes(*b"EMUL"), id as u32] {
+        for w in [SERIAL[0], SERIAL[1], id as u32] {
             body.extend(w.to_le_bytes());
         }
         body.extend(0u32.to_le_bytes());
@@ -477,6 +527,8 @@ pub const CONFIG: &[(&str, ConfKind, f64)] = &[
     ("servo.timeout_mode", ConfKind::Int, 12.0),
     ("servo.max_voltage", ConfKind::Float, 54.0),
     ("servo.max_current_A", ConfKind::Float, 100.0),
+    ("servo.max_velocity_derate", ConfKind::Float, 2.0),
+    ("servo.fault_temperature", ConfKind::Float, 75.0),
     ("servo.enable_motor_temperature", ConfKind::Int, 0.0),
     ("servopos.position_min", ConfKind::Float, f64::NAN),
     ("servopos.position_max", ConfKind::Float, f64::NAN),
@@ -592,6 +644,77 @@ mod tests {
         for line in ask(&mut s, "conf enumerate").lines().filter(|l| *l != "OK") {
             assert_eq!(ask(&mut s, &format!("conf set {line}")), "OK\r\n", "{line}");
         }
+    }
+
+    /// moteus_controller.cc: an unknown register reads as a read error, a mode the
+    /// firmware does not have is a write error (not a stop), and the command
+    /// registers are written only by a frame that writes the mode.
+    #[test]
+    fn registers_answer_as_the_firmware_s() {
+        use moteus_protocol::{Subframe, SubframeType, WriteCanData, parse_frame};
+        let mut s = EmulatedServo::new(11);
+        let frame = |build: &dyn Fn(&mut WriteCanData)| {
+            let mut f = CanFdFrame::new();
+            f.arbitration_id = moteus_protocol::calculate_arbitration_id(0, 11, 0, true);
+            build(&mut WriteCanData::new(&mut f));
+            f
+        };
+        // reads of 0x00a (motor temperature), 0x0fe (none), 0x101 (firmware version), 0x120 (serial)
+        let f = frame(&|w| {
+            for reg in [0x00a, 0x0fe, 0x101, 0x120] {
+                w.write_u8(0x19); // read, int32, one register
+                w.write_varuint(reg);
+            }
+        });
+        let mut fx = FrameEffects::default();
+        let reply = s.handle(&f, &mut fx).unwrap();
+        let subs: Vec<_> = parse_frame(reply.payload()).collect();
+        let value = |reg: u16| {
+            subs.iter().find_map(|x| match x {
+                Subframe::Register { subframe_type: SubframeType::Response, register, value: Some(v), .. } if *register == reg => Some(v.to_i32()),
+                _ => None,
+            })
+        };
+        assert_eq!(value(0x00a), Some(0), "no motor thermistor configured: 0");
+        assert_eq!(value(0x101), Some(0x0107));
+        assert_eq!(value(0x120), Some(0x5155));
+        assert!(subs.iter().any(|x| matches!(x, Subframe::Error { subframe_type: SubframeType::ReadError, register: 0x0fe, .. })), "{subs:?}");
+        // mode 99: a write error, the mode unchanged
+        let f = frame(&|w| {
+            w.write_u8(0x01);
+            w.write_varuint(0x000);
+            w.write_u8(99);
+            w.write_u8(0x11);
+            w.write_varuint(0x000);
+        });
+        let mut fx = FrameEffects::default();
+        let reply = s.handle(&f, &mut fx).unwrap();
+        assert_eq!(fx.commanded_mode, None);
+        assert!(parse_frame(reply.payload()).any(|x| matches!(x, Subframe::Error { subframe_type: SubframeType::WriteError, register: 0x000, .. })));
+        // a position write without a mode write is ignored
+        let f = frame(&|w| {
+            w.write_u8(0x0d);
+            w.write_varuint(0x020);
+            w.write_f32(0.3);
+        });
+        let mut fx = FrameEffects::default();
+        s.handle(&f, &mut fx);
+        assert_eq!(s.command.position, PositionRegisters::default().position);
+        // ilimit_scale (0x02b) with a mode write
+        let f = frame(&|w| {
+            w.write_u8(0x01);
+            w.write_varuint(0x000);
+            w.write_u8(10);
+            w.write_u8(0x0d);
+            w.write_varuint(0x02b);
+            w.write_f32(0.25);
+        });
+        let mut fx = FrameEffects::default();
+        s.handle(&f, &mut fx);
+        assert_eq!((fx.commanded_mode, s.command.ilimit_scale), (Some(Mode::Position), 0.25));
+        // with the thermistor enabled, 0x00a reads the motor's temperature
+        s.config.insert("servo.enable_motor_temperature".into(), 1.0);
+        assert_eq!(s.read_register(0x00a), Some(s.telemetry.motor_temperature));
     }
 
     #[test]

@@ -21,8 +21,18 @@ pub mod codes {
     pub const LIMIT_MAX_VELOCITY: i8 = 96;
     /// Bus voltage too low.
     pub const UNDER_VOLTAGE: i8 = 40;
-    /// Motor driver fault.
+    /// Motor driver fault (how a brown-out usually shows).
     pub const MOTOR_DRIVER: i8 = 33;
+    /// Bus voltage above `servo.max_voltage`.
+    pub const OVER_VOLTAGE: i8 = 34;
+    /// Board above `servo.fault_temperature`.
+    pub const OVER_TEMPERATURE: i8 = 38;
+    /// Control started outside `servopos.position_min/max`.
+    pub const START_OUTSIDE_LIMIT: i8 = 39;
+    /// A motor_position setting changed while in control.
+    pub const CONFIG_CHANGED: i8 = 41;
+    /// `servopos.position_min/max` beyond ±32768 rev.
+    pub const INVALID_LIMITS: i8 = 48;
     /// A stop position given with a velocity or acceleration limit (`fw/error.h`: kStopPositionDeprecated).
     pub const STOP_POSITION_DEPRECATED: i8 = 45;
 }
@@ -58,7 +68,11 @@ pub struct ActuatorParams {
     pub thermal_c_per_w: f64,
     pub thermal_tau_s: f64,
     pub ambient_c: f64,
+    /// Below this bus voltage the firmware reports under-voltage (40, bldc_servo_control.h:
+    /// about 4 V); below the gate driver's undervoltage lockout a brown-out shows as a
+    /// motor driver fault (33) first. The lockout, 6 V, is the DRV8323's order of magnitude: an estimate.
     pub min_voltage: f64,
+    pub driver_uvlo_v: f64,
 }
 
 impl Default for ActuatorParams {
@@ -74,7 +88,8 @@ impl Default for ActuatorParams {
             thermal_c_per_w: 1.5,
             thermal_tau_s: 120.0,
             ambient_c: 25.0,
-            min_voltage: 10.0,
+            min_voltage: 4.0,
+            driver_uvlo_v: 6.0,
         }
     }
 }
@@ -172,6 +187,9 @@ pub struct SimServo {
     powered_up: bool,
     /// The position command as prepared on arrival.
     prepared: Prepared,
+    /// Entering control from stopped: since when, and the mode it goes to (the
+    /// firmware passes through enabling and calibration, modes 2–4, with no torque).
+    entering: Option<(u64, Mode)>,
     /// Setpoint trajectory state (velocity/accel limited).
     setpoint_pos: f64,
     setpoint_vel: f64,
@@ -222,6 +240,7 @@ impl SimServo {
             fault: InjectedFault::default(),
             offset_rev: 0.0,
             powered_up: false,
+            entering: None,
             prepared: Prepared::default(),
             setpoint_pos: 0.0,
             setpoint_vel: 0.0,
@@ -331,15 +350,30 @@ impl SimServo {
                 t.mode = Mode::Stopped;
                 t.fault = 0;
                 self.last_command_ns = None;
+                self.entering = None;
             }
-            Mode::Position | Mode::ZeroVelocity if !faulted => {
-                if t.mode != Mode::Position && t.mode != Mode::ZeroVelocity {
-                    // entering position mode: the setpoint starts where the output is
-                    self.setpoint_pos = t.position as f64;
-                    self.setpoint_vel = 0.0;
-                    self.integral = 0.0;
+            Mode::Position | Mode::ZeroVelocity | Mode::Brake if !faulted => {
+                let active = matches!(t.mode, Mode::Position | Mode::ZeroVelocity | Mode::Brake | Mode::Timeout | Mode::StayWithin);
+                if !active && self.entering.is_none() {
+                    // entering control (bldc_servo.cc): invalid servo-side limits are fault 48,
+                    // a position outside them fault 39; else enabling and calibration first
+                    let cfg = |k: &str| self.registers.config.get(k).copied().unwrap_or(f64::NAN);
+                    let (lo, hi) = (cfg("servopos.position_min"), cfg("servopos.position_max"));
+                    let p = t.position as f64;
+                    if lo.abs() > 32768.0 || hi.abs() > 32768.0 {
+                        (t.mode, t.fault) = (Mode::Fault, codes::INVALID_LIMITS);
+                        return;
+                    }
+                    if (lo.is_finite() && p < lo) || (hi.is_finite() && p > hi) {
+                        (t.mode, t.fault) = (Mode::Fault, codes::START_OUTSIDE_LIMIT);
+                        return;
+                    }
+                    self.entering = Some((now_ns, mode));
+                    t.mode = Mode::Enabling;
                 }
-                if t.mode != Mode::Timeout {
+                if let Some((since, _)) = self.entering {
+                    self.entering = Some((since, mode));
+                } else if t.mode != Mode::Timeout {
                     t.mode = mode;
                 }
                 self.target = (mode == Mode::Position && c.position.is_finite()).then_some(c.position as f64);
@@ -441,17 +475,52 @@ impl SimServo {
         let servo_min = self.registers.config.get("servopos.position_min").copied().unwrap_or(f64::NAN);
         let servo_max = self.registers.config.get("servopos.position_max").copied().unwrap_or(f64::NAN);
 
+        let max_voltage = conf(&self.registers, "servo.max_voltage", 54.0);
+        let fault_temperature = conf(&self.registers, "servo.fault_temperature", 75.0);
+        let velocity_derate = conf(&self.registers, "servo.max_velocity_derate", 2.0).max(1e-6);
         let supply = self.fault.supply_v.unwrap_or(p.supply_v);
         let c = self.registers.command;
         let t = &mut self.registers.telemetry;
         // encoder: quantised, with the output offset
         let pos = ((true_pos_rev + self.offset_rev) * p.counts_per_rev).round() / p.counts_per_rev;
-        if let Some(code) = self.fault.fault_code {
+        // enabling, calibrating, calibration complete: 1 ms each (an estimate: the
+        // firmware's time is not published), no torque; then the commanded mode, its
+        // setpoint starting where the output is
+        if let Some((since, mode)) = self.entering {
+            let el = now_ns.saturating_sub(since);
+            t.mode = match el {
+                0..1_000_000 => Mode::Enabling,
+                1_000_000..2_000_000 => Mode::Calibrating,
+                2_000_000..3_000_000 => Mode::CalibrationComplete,
+                _ => {
+                    self.entering = None;
+                    self.setpoint_pos = pos;
+                    self.setpoint_vel = 0.0;
+                    self.integral = 0.0;
+                    mode
+                }
+            };
+        }
+        let controlling = !matches!(t.mode, Mode::Stopped | Mode::Fault);
+        let hard_fault = if let Some(code) = self.fault.fault_code {
+            Some(code)
+        } else if !controlling {
+            None
+        } else if supply < p.min_voltage {
+            Some(codes::UNDER_VOLTAGE)
+        } else if supply < p.driver_uvlo_v {
+            Some(codes::MOTOR_DRIVER)
+        } else if supply > max_voltage {
+            Some(codes::OVER_VOLTAGE)
+        } else if self.temperature_c > fault_temperature {
+            Some(codes::OVER_TEMPERATURE)
+        } else {
+            None
+        };
+        if let Some(code) = hard_fault {
             t.mode = Mode::Fault;
             t.fault = code;
-        } else if supply < p.min_voltage && t.mode != Mode::Stopped {
-            t.mode = Mode::Fault;
-            t.fault = codes::UNDER_VOLTAGE;
+            self.entering = None;
         }
         // watchdog: only position and stay-within modes time out (not zero velocity)
         if matches!(t.mode, Mode::Position | Mode::StayWithin) {
@@ -528,14 +597,23 @@ impl SimServo {
                 }
                 let v_ref = self.setpoint_vel;
                 let e = self.setpoint_pos - pos;
-                self.integral = (self.integral + ki * e * dt).clamp(-ilimit, ilimit);
+                let ils = if c.ilimit_scale.is_finite() { (c.ilimit_scale as f64).max(0.0) } else { 1.0 };
+                self.integral = (self.integral + ki * e * dt).clamp(-ilimit * ils, ilimit * ils);
                 let ff = if c.feedforward_torque.is_finite() { c.feedforward_torque as f64 } else { 0.0 };
                 let kps = if c.kp_scale.is_finite() { c.kp_scale as f64 } else { 1.0 };
                 let kds = if c.kd_scale.is_finite() { c.kd_scale as f64 } else { 1.0 };
                 let mut tau = kp * kps * e + kd * kds * (v_ref - vel_rev_s) + ff + self.integral;
-                if vel_rev_s.abs() > max_velocity && tau * vel_rev_s > 0.0 {
-                    tau = 0.0;
-                    fault_code = codes::LIMIT_MAX_VELOCITY;
+                // beyond servo.max_velocity, torque that speeds it up tapers to zero over
+                // servo.max_velocity_derate (bldc_servo_control.h limit_q_velocity), code 96
+                if vel_rev_s.abs() >= max_velocity && tau * vel_rev_s > 0.0 {
+                    let derate = 1.0 - (vel_rev_s.abs() - max_velocity) / velocity_derate;
+                    let cap = derate.clamp(0.0, 1.0) * p.peak_torque_nm;
+                    if tau.abs() > cap {
+                        tau = tau.signum() * cap;
+                    }
+                    if derate < 1.0 {
+                        fault_code = codes::LIMIT_MAX_VELOCITY;
+                    }
                 }
                 let cmd_max = if c.maximum_torque.is_finite() { c.maximum_torque as f64 } else { f64::INFINITY };
                 let limit = cmd_max.min(p.peak_torque_nm);
@@ -566,6 +644,11 @@ impl SimServo {
                 } else {
                     tau
                 }
+            }
+            // brake (15): the windings shorted, the back-EMF's current against the motion
+            Mode::Brake => {
+                let damping = p.torque_per_amp * p.torque_per_amp / p.winding_ohm * std::f64::consts::TAU;
+                (-damping * vel_rev_s).clamp(-p.peak_torque_nm, p.peak_torque_nm)
             }
             _ => 0.0,
         };
@@ -696,8 +779,10 @@ mod tests {
         c.accel_limit = Some(-1.0);
         c.serialize(&mut f, &Default::default());
         s.on_frame(&f, 1_000_000);
-        s.step(1_000_000, 0.001, 0.0, 0.0);
-        s.step(2_000_000, 0.001, 0.0, 0.0);
+        // (enabling and calibration first: 3 ms)
+        for k in 1..=5 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+        }
         assert!((s.torque_nm - 150.0 * 0.2).abs() < 1e-3 || s.torque_nm == 32.3, "{}", s.torque_nm);
     }
 
@@ -708,7 +793,13 @@ mod tests {
         s.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(0.1 * std::f64::consts::TAU), ..Default::default() })), 5_000_000);
         s.step(4_000_000, 0.001, 0.0, 0.0);
         assert_eq!((s.registers.telemetry.mode, s.torque_nm), (Mode::Stopped, 0.0), "not yet");
-        s.step(5_000_000, 0.001, 0.0, 0.0);
+        // from stopped the firmware passes through enabling, calibrating and calibration
+        // complete (modes 2, 3, 4) with no torque (bldc_servo.cc), here 1 ms each
+        for (k, mode) in [(5, Mode::Enabling), (6, Mode::Calibrating), (7, Mode::CalibrationComplete)] {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+            assert_eq!((s.registers.telemetry.mode, s.torque_nm), (mode, 0.0));
+        }
+        s.step(8_000_000, 0.001, 0.0, 0.0);
         assert_eq!(s.registers.telemetry.mode, Mode::Position);
         assert!((s.torque_nm - 15.0).abs() < 1e-3, "{}", s.torque_nm);
     }
@@ -722,10 +813,24 @@ mod tests {
         assert_eq!((s.registers.telemetry.mode, s.registers.telemetry.fault, s.torque_nm), (Mode::Fault, codes::MOTOR_DRIVER, 0.0));
         let mut b = SimServo::new(11, ActuatorParams::default());
         b.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(1.0), ..Default::default() })), 0);
-        b.fault.supply_v = Some(8.0);
+        // a brown-out shows first as the gate driver's fault (33), under-voltage (40) only below 4 V
+        b.fault.supply_v = Some(5.0);
         b.step(1_000_000, 0.001, 0.0, 0.0);
-        assert_eq!((b.registers.telemetry.mode, b.registers.telemetry.fault), (Mode::Fault, codes::UNDER_VOLTAGE));
-        assert!(b.registers.telemetry.voltage < 8.5);
+        assert_eq!((b.registers.telemetry.mode, b.registers.telemetry.fault), (Mode::Fault, codes::MOTOR_DRIVER));
+        assert!(b.registers.telemetry.voltage < 5.5);
+        let mut u = SimServo::new(11, ActuatorParams::default());
+        u.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(1.0), ..Default::default() })), 0);
+        u.fault.supply_v = Some(3.0);
+        u.step(1_000_000, 0.001, 0.0, 0.0);
+        assert_eq!((u.registers.telemetry.mode, u.registers.telemetry.fault), (Mode::Fault, codes::UNDER_VOLTAGE));
+        // 8 V: the servo runs (the controller's battery check is what stops the robot)
+        let mut ok = SimServo::new(11, ActuatorParams::default());
+        ok.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(1.0), ..Default::default() })), 0);
+        ok.fault.supply_v = Some(8.0);
+        for k in 1..=4 {
+            ok.step(k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        assert_eq!(ok.registers.telemetry.mode, Mode::Position);
     }
 
     #[test]
@@ -802,6 +907,95 @@ mod tests {
         assert!((k - k.round()).abs() < 1e-3, "{}", read(&p));
     }
 
+    /// A servo commanded from stopped at t = 0 and stepped to `until_ms` at the true `x` rev.
+    fn commanded(t: PositionTarget, x: f64, until_ms: u64, config: &[(&str, f64)]) -> SimServo {
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        for (k, v) in config {
+            s.registers.config.insert(k.to_string(), *v);
+        }
+        s.registers.config.insert("servo.default_timeout_s".into(), 10.0);
+        s.step(0, 0.001, x, 0.0);
+        s.on_frame(&frame(ServoCommand::Position(t)), 1);
+        for k in 1..=until_ms {
+            s.step(k * 1_000_000, 0.001, x, 0.0);
+        }
+        s
+    }
+
+    /// Hard faults where the firmware raises them (bldc_servo_control.h,
+    /// bldc_servo.cc): 34 above servo.max_voltage, 38 above servo.fault_temperature,
+    /// 39 control started outside servopos limits, 48 limits beyond ±32768 rev;
+    /// each a fault mode with no torque, until a stop.
+    #[test]
+    fn hard_faults_are_raised_as_the_firmware_raises_them() {
+        let hold = PositionTarget { position_rad: Some(0.0), ..Default::default() };
+        let fault = |s: &SimServo| (s.registers.telemetry.mode, s.registers.telemetry.fault, s.torque_nm);
+        let s = commanded(hold, 0.0, 5, &[("servo.max_voltage", 20.0)]);
+        assert_eq!(fault(&s), (Mode::Fault, codes::OVER_VOLTAGE, 0.0), "22.2 V on a 20 V limit");
+        let s = commanded(hold, 0.0, 5, &[("servo.fault_temperature", 20.0)]);
+        assert_eq!(fault(&s), (Mode::Fault, codes::OVER_TEMPERATURE, 0.0), "25 °C ambient on a 20 °C limit");
+        let s = commanded(hold, 0.01, 5, &[("servopos.position_min", -0.005), ("servopos.position_max", 0.005)]);
+        assert_eq!(fault(&s), (Mode::Fault, codes::START_OUTSIDE_LIMIT, 0.0));
+        let s = commanded(hold, 0.0, 5, &[("servopos.position_max", 40000.0)]);
+        assert_eq!(fault(&s), (Mode::Fault, codes::INVALID_LIMITS, 0.0));
+        // 41: the encoder's configuration changed while in control
+        let mut s = commanded(hold, 0.0, 5, &[]);
+        assert_eq!(s.registers.telemetry.mode, Mode::Position);
+        console(&mut s, "conf set motor_position.rotor_to_output_ratio 0.1", 6_000_000);
+        s.step(6_000_000, 0.001, 0.0, 0.0);
+        assert_eq!(fault(&s), (Mode::Fault, codes::CONFIG_CHANGED, 0.0));
+        // a stop clears it
+        s.on_frame(&frame(ServoCommand::Stop), 7_000_000);
+        s.step(7_000_000, 0.001, 0.0, 0.0);
+        assert_eq!(s.registers.telemetry.mode, Mode::Stopped);
+    }
+
+    /// Above servo.max_velocity the torque that speeds the output up tapers to zero
+    /// over servo.max_velocity_derate rev/s (limit_q_velocity), code 96; torque
+    /// against the motion is not limited.
+    #[test]
+    fn the_velocity_limit_tapers_torque_over_the_derate_band() {
+        let mut s = commanded(PositionTarget { position_rad: Some(std::f64::consts::TAU * 100.0), ..Default::default() }, 0.0, 5, &[("servo.max_velocity", 2.0)]);
+        let at = |s: &mut SimServo, v: f64, k: u64| {
+            s.step(k * 1_000_000, 0.001, 0.0, v);
+            (s.torque_nm, s.registers.telemetry.fault)
+        };
+        let (t0, c0) = at(&mut s, 1.9, 6);
+        assert!((t0 - 32.3).abs() < 1e-9 && c0 == codes::LIMIT_MAX_TORQUE || c0 == 0, "{t0} {c0}");
+        let (t1, c1) = at(&mut s, 3.0, 7);
+        assert!((t1 - 0.5 * 32.3).abs() < 1e-6 && c1 == codes::LIMIT_MAX_VELOCITY, "half-way through the band: {t1} {c1}");
+        let (t2, c2) = at(&mut s, 4.5, 8);
+        assert!(t2 == 0.0 && c2 == codes::LIMIT_MAX_VELOCITY, "{t2}");
+        // braking against the motion is not limited
+        s.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(-std::f64::consts::TAU * 100.0), ..Default::default() })), 9_000_000);
+        let (t3, _) = at(&mut s, 4.5, 9);
+        assert!(t3 < -30.0, "{t3}");
+    }
+
+    /// Brake mode (15): the windings shorted, a torque against the motion only.
+    #[test]
+    fn brake_mode_resists_motion_with_no_setpoint() {
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        s.step(0, 0.001, 0.0, 0.0);
+        let mut f = quad_can::CanFdFrame::new();
+        f.arbitration_id = 0x000b;
+        {
+            let mut w = moteus_protocol::WriteCanData::new(&mut f);
+            w.write_u8(0x01);
+            w.write_varuint(0x000);
+            w.write_u8(15);
+        }
+        s.on_frame(&f, 1);
+        for k in 1..=4 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        assert_eq!((s.registers.telemetry.mode, s.torque_nm), (Mode::Brake, 0.0));
+        s.step(5_000_000, 0.001, 0.0, 0.01);
+        assert!(s.torque_nm < 0.0, "{}", s.torque_nm);
+        s.step(6_000_000, 0.001, 0.0, -0.01);
+        assert!(s.torque_nm > 0.0);
+    }
+
     /// moteus latches its output position at power-up modulo one rotor turn
     /// (motor_position.h): whatever the true angle, the first reading lies within
     /// ±1/38 rev at 19:1 and differs from the truth by whole 1/19 rev turns.
@@ -835,19 +1029,23 @@ mod tests {
         }
         s.step(0, 0.001, 0.0, 0.0);
         let rev = |r: f64| r * std::f64::consts::TAU;
-        // NaN limits on the wire: the defaults
+        // NaN limits on the wire: the defaults (the first command also enables the servo: 3 ms)
         command_at(&mut s, PositionTarget { position_rad: Some(rev(1.0)), ..Default::default() }, 1);
         s.step(1_000_000, 0.001, 0.0, 0.0);
+        assert_eq!((s.prepared.velocity_limit, s.prepared.accel_limit), (Some(5.0), Some(10.0)));
+        s.step(1_500_000, 0.001, 0.0, 0.0);
+        s.step(1_900_000, 0.001, 0.0, 0.0);
         assert_eq!((s.prepared.velocity_limit, s.prepared.accel_limit), (Some(5.0), Some(10.0)));
         // negative: no limit, and the velocity limit is then... none at all
         command_at(&mut s, PositionTarget { position_rad: Some(rev(1.0)), velocity_limit_rad_s: Some(-1.0), accel_limit_rad_s2: Some(-1.0), ..Default::default() }, 2_000_000);
         s.step(2_000_000, 0.001, 0.0, 0.0);
+        s.step(3_100_000, 0.001, 0.0, 0.0);
         assert_eq!((s.prepared.velocity_limit, s.prepared.accel_limit), (None, None));
         // with no velocity limit the setpoint jumps to the target
         assert!((s.setpoint_pos - 1.0).abs() < 1e-5, "{}", s.setpoint_pos);
         // only an acceleration limit: the velocity limit is servo.max_velocity; above it: capped
-        command_at(&mut s, PositionTarget { position_rad: Some(0.0), velocity_limit_rad_s: Some(-1.0), accel_limit_rad_s2: Some(rev(3.0)), ..Default::default() }, 3_000_000);
-        s.step(3_000_000, 0.001, 0.0, 0.0);
+        command_at(&mut s, PositionTarget { position_rad: Some(0.0), velocity_limit_rad_s: Some(-1.0), accel_limit_rad_s2: Some(rev(3.0)), ..Default::default() }, 3_500_000);
+        s.step(3_500_000, 0.001, 0.0, 0.0);
         assert_eq!(s.prepared.velocity_limit, Some(8.0));
         assert!((s.prepared.accel_limit.unwrap() - 3.0).abs() < 1e-4);
         command_at(&mut s, PositionTarget { position_rad: Some(0.0), velocity_rad_s: Some(rev(20.0)), velocity_limit_rad_s: Some(rev(50.0)), ..Default::default() }, 4_000_000);
@@ -1028,7 +1226,9 @@ mod zero_velocity {
         cmd.kd_scale = Some(0.5);
         cmd.serialize(&mut f, &ZeroVelocityFormat::default());
         s.on_frame(&f, 0);
-        s.step(1_000_000, 0.001, 0.0, 0.4);
+        for k in 1..=4 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.4);
+        }
         assert_eq!(s.registers.telemetry.mode, Mode::ZeroVelocity);
         // kd 10 N·m/(rev/s) × 0.5 × 0.4 rev/s
         assert!((s.torque_nm + 2.0).abs() < 1e-9, "{}", s.torque_nm);

@@ -188,7 +188,8 @@ fn injected_faults_reach_the_controller() {
     let cmds = hold(&q);
     ls.cycle(&cmds).unwrap();
     ls.sim.servo(ServoAddress { bus: 2, id: 21 }).unwrap().borrow_mut().fault.fault_code = Some(codes::MOTOR_DRIVER);
-    ls.sim.servo(ServoAddress { bus: 3, id: 32 }).unwrap().borrow_mut().fault.supply_v = Some(7.0);
+    // (a deep brown-out: below 4 V the firmware reports under-voltage)
+    ls.sim.servo(ServoAddress { bus: 3, id: 32 }).unwrap().borrow_mut().fault.supply_v = Some(3.5);
     ls.bus.transport.set_fault(4, 43, Fault { absent: true, ..Default::default() });
     ls.sim.world.set_stuck(0, 1, true);
     let q_stuck = ls.sim.state().q[0][1];
@@ -200,7 +201,7 @@ fn injected_faults_reach_the_controller() {
     let h = ls.bus.health();
     assert_eq!((h[3].last.unwrap().0.mode, h[3].last.unwrap().0.fault), (Mode::Fault, codes::MOTOR_DRIVER));
     assert_eq!((h[7].last.unwrap().0.mode, h[7].last.unwrap().0.fault), (Mode::Fault, codes::UNDER_VOLTAGE));
-    assert!(h[7].last.unwrap().0.voltage_v < 8.0);
+    assert!(h[7].last.unwrap().0.voltage_v < 4.0);
     assert!(h[11].lost(), "the silent servo is lost after three misses");
     // the jammed joint does not move although its servo pushes (hard, towards its target)
     let s = ls.sim.state();
