@@ -75,6 +75,16 @@ pub struct ActuatorParams {
     pub driver_uvlo_v: f64,
 }
 
+impl ActuatorParams {
+    /// The output's no-load speed at `bus_v`, rev/s: the motors' Kv is not published,
+    /// so it is estimated from the torque constant (Kv ≈ 8.27 / Kt in rpm/V, Kt at the
+    /// motor = torque_per_amp × the gear ratio), which makes the output's no-load speed
+    /// 8.27·V / (60·Kt_out), whatever the ratio: 1.79 rev/s (11.3 rad/s) at 22.2 V.
+    pub fn no_load_speed_rev_s(&self, bus_v: f64) -> f64 {
+        (8.27 * bus_v / (60.0 * self.torque_per_amp)).max(1e-6)
+    }
+}
+
 impl Default for ActuatorParams {
     fn default() -> Self {
         ActuatorParams {
@@ -552,18 +562,29 @@ impl SimServo {
                         self.setpoint_vel = vcmd;
                         self.target = None;
                     }
-                    // limited trajectory towards the target, arriving at the commanded velocity
+                    // limited: the target moves on at the commanded velocity (position +
+                    // velocity·t, bldc_servo_position.h); the setpoint closes on it within the
+                    // limits, arriving at the commanded velocity, and only then is the
+                    // trajectory complete
                     Some(tp) => {
                         let err = tp - self.setpoint_pos;
-                        let v_des = if err == 0.0 { 0.0 } else { err.signum() * vlim.unwrap_or(f64::INFINITY).min(alim.map_or(f64::INFINITY, |a| (2.0 * a * err.abs()).sqrt())) };
+                        let vmax = vlim.unwrap_or(f64::INFINITY);
+                        // the fastest closing speed (relative to the target) that can still stop relative to it in time
+                        let close = alim.map_or(f64::INFINITY, |a| (2.0 * a * err.abs()).sqrt());
+                        let v_des = if err == 0.0 { vcmd } else { (vcmd + err.signum() * close).clamp(-vmax, vmax) };
+                        let before = self.setpoint_vel;
                         self.setpoint_vel += (v_des - self.setpoint_vel).clamp(-max_dv, max_dv);
-                        let step = self.setpoint_vel * dt;
-                        if err == 0.0 || (err > 0.0 && step >= err) || (err < 0.0 && step <= err) {
-                            self.setpoint_pos = tp;
+                        let closing = (self.setpoint_vel - vcmd) * dt;
+                        let next_target = tp + vcmd * dt;
+                        let arrives = err == 0.0 || (err > 0.0 && closing >= err) || (err < 0.0 && closing <= err);
+                        // (arriving sets the commanded velocity: within one step's acceleration of the last)
+                        if arrives && (before - vcmd).abs() <= max_dv.max(1e-12) {
+                            self.setpoint_pos = next_target;
                             self.setpoint_vel = vcmd;
                             self.target = None;
                         } else {
-                            self.setpoint_pos += step;
+                            self.setpoint_pos += self.setpoint_vel * dt;
+                            self.target = Some(next_target);
                         }
                     }
                     // no position to reach (NaN, or reached): follow the commanded velocity
@@ -651,6 +672,16 @@ impl SimServo {
                 (-damping * vel_rev_s).clamp(-p.peak_torque_nm, p.peak_torque_nm)
             }
             _ => 0.0,
+        };
+        // the motor's torque–speed envelope: back-EMF leaves no voltage to drive current
+        // at the no-load speed, so torque that speeds the output up falls linearly to
+        // zero there (braking torque is not limited); see `no_load_speed_rev_s`
+        let v_nl = p.no_load_speed_rev_s(supply);
+        let torque = if torque * vel_rev_s > 0.0 {
+            let cap = p.peak_torque_nm * (1.0 - vel_rev_s.abs() / v_nl).max(0.0);
+            torque.clamp(-cap, cap)
+        } else {
+            torque
         };
         // electrical and thermal
         let current = torque / p.torque_per_amp;
@@ -955,20 +986,24 @@ mod tests {
     /// against the motion is not limited.
     #[test]
     fn the_velocity_limit_tapers_torque_over_the_derate_band() {
-        let mut s = commanded(PositionTarget { position_rad: Some(std::f64::consts::TAU * 100.0), ..Default::default() }, 0.0, 5, &[("servo.max_velocity", 2.0)]);
+        let cfg = [("servo.max_velocity", 0.5), ("servo.max_velocity_derate", 0.4)];
+        let mut s = commanded(PositionTarget { position_rad: Some(std::f64::consts::TAU * 100.0), ..Default::default() }, 0.0, 5, &cfg);
         let at = |s: &mut SimServo, v: f64, k: u64| {
             s.step(k * 1_000_000, 0.001, 0.0, v);
             (s.torque_nm, s.registers.telemetry.fault)
         };
-        let (t0, c0) = at(&mut s, 1.9, 6);
-        assert!((t0 - 32.3).abs() < 1e-9 && c0 == codes::LIMIT_MAX_TORQUE || c0 == 0, "{t0} {c0}");
-        let (t1, c1) = at(&mut s, 3.0, 7);
-        assert!((t1 - 0.5 * 32.3).abs() < 1e-6 && c1 == codes::LIMIT_MAX_VELOCITY, "half-way through the band: {t1} {c1}");
-        let (t2, c2) = at(&mut s, 4.5, 8);
+        let envelope = |v: f64| 32.3 * (1.0 - v / ActuatorParams::default().no_load_speed_rev_s(22.2));
+        // below max_velocity: only the motor's envelope
+        let (t0, c0) = at(&mut s, 0.4, 6);
+        assert!((t0 - envelope(0.4)).abs() < 1e-6 && c0 != codes::LIMIT_MAX_VELOCITY, "{t0} {c0}");
+        // half-way through the band: half the torque (below the envelope there), code 96
+        let (t1, c1) = at(&mut s, 0.7, 7);
+        assert!((t1 - 0.5 * 32.3).abs() < 1e-6 && t1 < envelope(0.7) && c1 == codes::LIMIT_MAX_VELOCITY, "{t1} {c1}");
+        let (t2, c2) = at(&mut s, 0.95, 8);
         assert!(t2 == 0.0 && c2 == codes::LIMIT_MAX_VELOCITY, "{t2}");
         // braking against the motion is not limited
         s.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(-std::f64::consts::TAU * 100.0), ..Default::default() })), 9_000_000);
-        let (t3, _) = at(&mut s, 4.5, 9);
+        let (t3, _) = at(&mut s, 0.95, 9);
         assert!(t3 < -30.0, "{t3}");
     }
 
@@ -994,6 +1029,54 @@ mod tests {
         assert!(s.torque_nm < 0.0, "{}", s.torque_nm);
         s.step(6_000_000, 0.001, 0.0, -0.01);
         assert!(s.torque_nm > 0.0);
+    }
+
+    /// bldc_servo_position.h: with a velocity in the command the target moves on
+    /// (position + velocity·t); the limited setpoint catches it, never changing its
+    /// velocity faster than the acceleration limit, and ends moving with it at the
+    /// commanded velocity; "trajectory complete" only then.
+    #[test]
+    fn a_limited_trajectory_arrives_at_the_moving_target_at_its_velocity() {
+        let rev = |r: f64| r * std::f64::consts::TAU;
+        let t = PositionTarget { position_rad: Some(rev(0.2)), velocity_rad_s: Some(rev(0.5)), velocity_limit_rad_s: Some(rev(3.0)), accel_limit_rad_s2: Some(rev(2.0)), ..Default::default() };
+        let mut s = commanded(t, 0.0, 4, &[]);
+        assert_eq!(s.registers.telemetry.mode, Mode::Position);
+        let (mut last_v, mut worst_dv, mut completed_at) = (s.setpoint_vel, 0.0f64, None);
+        for k in 5..3000u64 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+            worst_dv = worst_dv.max((s.setpoint_vel - last_v).abs());
+            last_v = s.setpoint_vel;
+            if s.registers.telemetry.trajectory_complete && completed_at.is_none() {
+                completed_at = Some(k);
+                // complete: on the moving target (0.2 + 0.5·(t − t_command)), at its velocity
+                let target = 0.2 + 0.5 * (k as f64 * 1e-3 - 1e-9);
+                assert!((s.setpoint_vel - 0.5).abs() < 1e-9, "{}", s.setpoint_vel);
+                assert!((s.setpoint_pos - target).abs() < 2e-3, "{} vs {target}", s.setpoint_pos);
+            }
+        }
+        assert!(completed_at.is_some_and(|k| k > 100), "{completed_at:?}");
+        assert!(worst_dv <= 2.0 * 0.001 + 1e-9, "the acceleration limit holds throughout, arrival included: {worst_dv}");
+        assert!((s.setpoint_vel - 0.5).abs() < 1e-9);
+    }
+
+    /// The torque–speed envelope: torque that speeds the output up falls linearly to
+    /// zero at the no-load speed (back-EMF); braking torque is not limited by it.
+    #[test]
+    fn torque_that_speeds_the_output_up_falls_to_zero_at_the_no_load_speed() {
+        let p = ActuatorParams::default();
+        let v_nl = p.no_load_speed_rev_s(p.supply_v);
+        assert!((v_nl - 1.79).abs() < 0.01, "{v_nl}");
+        let mut s = commanded(PositionTarget { position_rad: Some(std::f64::consts::TAU * 50.0), ..Default::default() }, 0.0, 5, &[]);
+        for (k, frac) in [(6u64, 0.25), (7, 0.5), (8, 0.9), (9, 1.2)] {
+            s.step(k * 1_000_000, 0.001, 0.0, frac * v_nl);
+            let want = 32.3 * (1.0 - frac).max(0.0);
+            assert!((s.torque_nm - want).abs() < 1e-6, "at {frac} of no-load: {} vs {want}", s.torque_nm);
+        }
+        // a halved battery halves the no-load speed
+        assert!((p.no_load_speed_rev_s(11.1) - v_nl / 2.0).abs() < 1e-9);
+        // against the motion: the full torque
+        s.step(10_000_000, 0.001, 0.0, -0.9 * v_nl);
+        assert!((s.torque_nm - 32.3).abs() < 1e-6, "{}", s.torque_nm);
     }
 
     /// moteus latches its output position at power-up modulo one rotor turn
