@@ -31,6 +31,10 @@ pub struct Patch {
     pub height_m: f64,
 }
 
+/// The legs' links as capsules of this radius, m: an estimate of their tubes
+/// (the URDF models only the feet and the chassis' box).
+pub const LINK_RADIUS_M: f32 = 0.015;
+
 /// How the world starts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WorldSetup {
@@ -214,6 +218,22 @@ impl RobotWorld {
                 rj.data.set_local_frame1(Pose::from_parts(v3(&joint.origin.trans), quat(&joint.origin.rot) * ra));
                 rj.data.set_local_frame2(Pose::from_parts(Vec3::ZERO, ra));
                 joints[l][j] = multibody_joints.insert(parent, body, rj, true).expect("a tree");
+                // the upper and lower links as capsules (the URDF gives them no geometry):
+                // a knee or a shin that meets the ground, the body or another leg is a
+                // contact, so kneeling or folding a leg into the body shows. The lower one
+                // stops short of the foot, which stays the only contact at the sole.
+                let segment = match j {
+                    1 => leg.chain.joints.get(2).map(|k| (Vec3::ZERO, v3(&k.origin.trans))),
+                    2 => {
+                        let tip = v3(&leg.chain.tip_offset.trans);
+                        let back = (leg.foot_radius as f32 + LINK_RADIUS_M).min(0.5 * tip.length());
+                        Some((Vec3::ZERO, tip - tip.normalize_or_zero() * back))
+                    }
+                    _ => None,
+                };
+                if let Some((a, b)) = segment {
+                    colliders.insert_with_parent(ColliderBuilder::capsule_from_endpoints(a, b, LINK_RADIUS_M).density(0.0).friction(0.5).restitution(0.0), body, &mut bodies);
+                }
                 links[l][j] = body;
                 axes[l][j] = axis;
                 parent = body;
