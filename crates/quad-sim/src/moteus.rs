@@ -105,8 +105,12 @@ pub struct EmulatedServo {
     pub id: u8,
     pub telemetry: Telemetry,
     pub command: PositionRegisters,
-    /// Values set with `conf set` (as moteus stores them: by name).
-    pub config: BTreeMap<String, f64>,
+    /// Values set with `conf set` (as moteus stores them: by name); read with
+    /// [`EmulatedServo::config`], written with [`EmulatedServo::set_config`].
+    config: BTreeMap<String, f64>,
+    /// The same, typed: what the control law reads every step (a map lookup by
+    /// name per value per step cost a tenth of the simulator's time).
+    pub settings: Settings,
     /// A re-zero received and not yet applied by the plant.
     pub pending_rezero: Option<Rezero>,
     /// `conf write` count (flash writes), and what the last one stored (`conf load` restores it).
@@ -127,6 +131,7 @@ impl EmulatedServo {
             telemetry: Telemetry::default(),
             command: PositionRegisters::default(),
             config: CONFIG.iter().map(|&(k, _, v)| (k.to_string(), if k == "id.id" { id as f64 } else { v })).collect(),
+            settings: Settings::default(),
             pending_rezero: None,
             config_writes: 0,
             stored: None,
@@ -135,13 +140,30 @@ impl EmulatedServo {
             diag_skip: false,
             write_errors: Vec::with_capacity(4),
         }
+        .with_settings()
+    }
+
+    fn with_settings(mut self) -> Self {
+        self.settings = Settings::from_config(&self.config);
+        self
+    }
+
+    /// The configuration by name.
+    pub fn config(&self) -> &BTreeMap<String, f64> {
+        &self.config
+    }
+
+    /// Sets one configuration value (as `conf set` does, unchecked).
+    pub fn set_config(&mut self, key: &str, value: f64) {
+        self.config.insert(key.to_string(), value);
+        self.settings = Settings::from_config(&self.config);
     }
 
     /// A register's value, or None for one the firmware does not have (a read error).
     fn read_register(&self, reg: u16) -> Option<f32> {
         let t = &self.telemetry;
         let c = &self.command;
-        let motor_temperature = self.config.get("servo.enable_motor_temperature").is_some_and(|&v| v != 0.0);
+        let motor_temperature = self.settings.enable_motor_temperature;
         Some(match reg {
             0x000 => t.mode as u8 as f32,
             0x001 => t.position,
@@ -311,7 +333,7 @@ impl EmulatedServo {
                 (Ok(_), None) => "ERR error setting\r\n".into(),
                 (Ok(kind), Some(v)) => {
                     let v = if kind == ConfKind::Int { v.trunc() } else { v };
-                    self.config.insert(key.to_string(), v);
+                    self.set_config(key, v);
                     // the encoder's configuration changed under a running control loop: fault 41
                     if key.starts_with("motor_position.") && !matches!(self.telemetry.mode, Mode::Stopped | Mode::Fault) {
                         (self.telemetry.mode, self.telemetry.fault) = (Mode::Fault, 41);
@@ -350,12 +372,14 @@ impl EmulatedServo {
             ["conf", "load"] => {
                 if let Some(c) = &self.stored {
                     self.config = c.clone();
+                    self.settings = Settings::from_config(&self.config);
                 }
                 "OK\r\n".into()
             }
             ["conf", "default"] => {
                 let id = self.id;
                 self.config = CONFIG.iter().map(|&(k, _, v)| (k.to_string(), if k == "id.id" { id as f64 } else { v })).collect();
+                self.settings = Settings::from_config(&self.config);
                 "OK\r\n".into()
             }
             ["conf", ..] => "ERR unknown subcommand\r\n".into(),
@@ -486,6 +510,57 @@ fn telemetry_line(id: u8, line: &str) -> Option<Vec<u8>> {
     out.extend((body.len() as u32).to_le_bytes());
     out.extend(body);
     Some(out)
+}
+
+/// The configuration values the emulation acts on, typed (NaN: unset or nan).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Settings {
+    pub kp: f64,
+    pub ki: f64,
+    pub kd: f64,
+    pub ilimit: f64,
+    pub max_velocity: f64,
+    pub max_velocity_derate: f64,
+    pub default_velocity_limit: f64,
+    pub default_accel_limit: f64,
+    pub default_timeout_s: f64,
+    pub timeout_mode: f64,
+    pub timeout_max_torque_nm: f64,
+    pub max_voltage: f64,
+    pub fault_temperature: f64,
+    pub position_min: f64,
+    pub position_max: f64,
+    pub rotor_to_output_ratio: f64,
+    pub output_sign: f64,
+    pub output_offset: f64,
+    pub enable_motor_temperature: bool,
+}
+
+impl Settings {
+    fn from_config(c: &BTreeMap<String, f64>) -> Self {
+        let g = |k: &str| c.get(k).copied().unwrap_or(f64::NAN);
+        Settings {
+            kp: g("servo.pid_position.kp"),
+            ki: g("servo.pid_position.ki"),
+            kd: g("servo.pid_position.kd"),
+            ilimit: g("servo.pid_position.ilimit"),
+            max_velocity: g("servo.max_velocity"),
+            max_velocity_derate: g("servo.max_velocity_derate"),
+            default_velocity_limit: g("servo.default_velocity_limit"),
+            default_accel_limit: g("servo.default_accel_limit"),
+            default_timeout_s: g("servo.default_timeout_s"),
+            timeout_mode: g("servo.timeout_mode"),
+            timeout_max_torque_nm: g("servo.timeout_max_torque_Nm"),
+            max_voltage: g("servo.max_voltage"),
+            fault_temperature: g("servo.fault_temperature"),
+            position_min: g("servopos.position_min"),
+            position_max: g("servopos.position_max"),
+            rotor_to_output_ratio: g("motor_position.rotor_to_output_ratio"),
+            output_sign: g("motor_position.output.sign"),
+            output_offset: g("motor_position.output.offset"),
+            enable_motor_temperature: g("servo.enable_motor_temperature") == 1.0,
+        }
+    }
 }
 
 /// A re-zero of the output position (board_debug.cc, moteus_controller.cc).
@@ -713,7 +788,7 @@ mod tests {
         s.handle(&f, &mut fx);
         assert_eq!((fx.commanded_mode, s.command.ilimit_scale), (Some(Mode::Position), 0.25));
         // with the thermistor enabled, 0x00a reads the motor's temperature
-        s.config.insert("servo.enable_motor_temperature".into(), 1.0);
+        s.set_config("servo.enable_motor_temperature", 1.0);
         assert_eq!(s.read_register(0x00a), Some(s.telemetry.motor_temperature));
     }
 
@@ -731,7 +806,7 @@ mod tests {
         s.diag_out.clear();
         s.receive(&console_frame(11, b"conf set servo.pid_position.kp 3\n"), &mut fx);
         assert_eq!(String::from_utf8_lossy(&s.diag_out), "OK\r\n");
-        assert_eq!(s.config.get("servo.pid_position.kp"), Some(&3.0));
+        assert_eq!(s.config().get("servo.pid_position.kp"), Some(&3.0));
         // answers nobody polls for stay bounded
         for _ in 0..1000 {
             s.receive(&console_frame(11, b"conf set servo.pid_position.kp 3\n"), &mut fx);

@@ -219,8 +219,9 @@ pub struct SimServo {
     pub first_violation: Option<(u64, String)>,
 }
 
-fn conf(s: &EmulatedServo, key: &str, default: f64) -> f64 {
-    s.config.get(key).copied().filter(|v| !v.is_nan()).unwrap_or(default)
+/// A configuration value, or `default` when it is unset (NaN).
+fn or_default(v: f64, default: f64) -> f64 {
+    if v.is_nan() { default } else { v }
 }
 
 impl SimServo {
@@ -240,7 +241,7 @@ impl SimServo {
             ("motor_position.rotor_to_output_ratio", 1.0 / 19.0),
             ("motor_position.output.sign", 1.0),
         ] {
-            registers.config.insert(k.into(), v);
+            registers.set_config(k, v);
         }
         registers.telemetry.voltage = params.supply_v as f32;
         registers.telemetry.temperature = params.ambient_c as f32;
@@ -276,9 +277,9 @@ impl SimServo {
         use crate::moteus::Rezero;
         let reading = self.registers.telemetry.position as f64;
         let true_pos = reading - self.offset_rev;
-        let turn = conf(&self.registers, "motor_position.rotor_to_output_ratio", 1.0 / 19.0).abs();
-        let sign = conf(&self.registers, "motor_position.output.sign", 1.0).signum();
-        let offset = conf(&self.registers, "motor_position.output.offset", 0.0);
+        let turn = or_default(self.registers.settings.rotor_to_output_ratio, 1.0 / 19.0).abs();
+        let sign = or_default(self.registers.settings.output_sign, 1.0).signum();
+        let offset = or_default(self.registers.settings.output_offset, 0.0);
         // what the rotor's encoder knows (the output modulo a rotor turn) plus the
         // configured offset; nearest x among the readings whole rotor turns from it
         let nearest = |x: f64, base: f64| base + ((x - base) / turn).round() * turn;
@@ -288,7 +289,7 @@ impl SimServo {
             Rezero::CfgSetOutput(x) => {
                 // offset 0, nearest x, then the offset takes the rest of the error
                 let without = nearest(x, true_pos);
-                self.registers.config.insert("motor_position.output.offset".into(), (x - without) * sign);
+                self.registers.set_config("motor_position.output.offset", (x - without) * sign);
                 x
             }
         };
@@ -307,7 +308,7 @@ impl SimServo {
     /// powered and lifted onto the stand (`quadd sim serve --homed`). Powered up
     /// here if it was not yet.
     pub fn rezero_to_truth(&mut self) {
-        let new = conf(&self.registers, "motor_position.output.offset", 0.0);
+        let new = or_default(self.registers.settings.output_offset, 0.0);
         let d = new - self.offset_rev;
         self.offset_rev = new;
         self.powered_up = true;
@@ -367,8 +368,7 @@ impl SimServo {
                 if !active && self.entering.is_none() {
                     // entering control (bldc_servo.cc): invalid servo-side limits are fault 48,
                     // a position outside them fault 39; else enabling and calibration first
-                    let cfg = |k: &str| self.registers.config.get(k).copied().unwrap_or(f64::NAN);
-                    let (lo, hi) = (cfg("servopos.position_min"), cfg("servopos.position_max"));
+                    let (lo, hi) = (self.registers.settings.position_min, self.registers.settings.position_max);
                     let p = t.position as f64;
                     if lo.abs() > 32768.0 || hi.abs() > 32768.0 {
                         (t.mode, t.fault) = (Mode::Fault, codes::INVALID_LIMITS);
@@ -416,7 +416,7 @@ impl SimServo {
     /// the velocity limit is at most `servo.max_velocity` (and is that when only
     /// an acceleration limit is given); the commanded velocity is clamped to it.
     fn prepare(r: &EmulatedServo, c: &crate::moteus::PositionRegisters) -> Prepared {
-        let cfg = |k: &str| r.config.get(k).copied().unwrap_or(f64::NAN);
+        let st = &r.settings;
         let resolve = |v: f32, default: f64| {
             let v = v as f64;
             if v.is_nan() {
@@ -427,11 +427,11 @@ impl SimServo {
                 v
             }
         };
-        let (mut vlim, alim) = (resolve(c.velocity_limit, cfg("servo.default_velocity_limit")), resolve(c.accel_limit, cfg("servo.default_accel_limit")));
+        let (mut vlim, alim) = (resolve(c.velocity_limit, st.default_velocity_limit), resolve(c.accel_limit, st.default_accel_limit));
         // (a negative default is no limit too)
         let (mut vlim_s, alim_s) = (vlim.is_finite() && vlim >= 0.0, alim.is_finite() && alim >= 0.0);
         if vlim_s || alim_s {
-            let max_velocity = conf(r, "servo.max_velocity", 10.0);
+            let max_velocity = or_default(r.settings.max_velocity, 10.0);
             vlim = if vlim_s { vlim.min(max_velocity) } else { max_velocity };
             vlim_s = true;
         }
@@ -459,35 +459,33 @@ impl SimServo {
             // encoder, which knows the output only modulo one rotor turn: the true angle
             // (plus `motor_position.output.offset`) wrapped into ±half a rotor turn at the
             // output (motor_position.h), home state 1 until a re-zero (moteus_controller.cc)
-            let turn = conf(&self.registers, "motor_position.rotor_to_output_ratio", 1.0 / 19.0).abs();
-            let cfg_offset = conf(&self.registers, "motor_position.output.offset", 0.0);
+            let turn = or_default(self.registers.settings.rotor_to_output_ratio, 1.0 / 19.0).abs();
+            let cfg_offset = or_default(self.registers.settings.output_offset, 0.0);
             let raw = true_pos_rev + cfg_offset;
             let latched = raw - (raw / turn).round() * turn;
             self.offset_rev = latched - true_pos_rev;
             self.registers.telemetry.home_state = 1;
             self.powered_up = true;
         }
-        let kp = conf(&self.registers, "servo.pid_position.kp", 150.0);
-        let ki = conf(&self.registers, "servo.pid_position.ki", 0.0);
-        let kd = conf(&self.registers, "servo.pid_position.kd", 10.0);
-        let ilimit = conf(&self.registers, "servo.pid_position.ilimit", 0.0).max(0.0);
+        let kp = or_default(self.registers.settings.kp, 150.0);
+        let ki = or_default(self.registers.settings.ki, 0.0);
+        let kd = or_default(self.registers.settings.kd, 10.0);
+        let ilimit = or_default(self.registers.settings.ilimit, 0.0).max(0.0);
         // `servo.default_timeout_s = nan` disables the watchdog (moteus: bldc_servo.cc)
-        let timeout_s = match self.registers.config.get("servo.default_timeout_s") {
-            Some(v) if v.is_nan() => f64::INFINITY,
-            Some(&v) => v,
-            None => 0.1,
+        let timeout_s = match self.registers.settings.default_timeout_s {
+            v if v.is_nan() => f64::INFINITY,
+            v => v,
         };
         // what a timeout does and how hard: servo.timeout_mode (12 zero velocity, 0 stop,
         // 10 hold position, 15 brake) and servo.timeout_max_torque_Nm (default 5 N·m)
-        let timeout_mode = conf(&self.registers, "servo.timeout_mode", 12.0) as i32;
-        let timeout_max = conf(&self.registers, "servo.timeout_max_torque_Nm", 5.0).max(0.0);
-        let max_velocity = conf(&self.registers, "servo.max_velocity", 10.0);
-        let servo_min = self.registers.config.get("servopos.position_min").copied().unwrap_or(f64::NAN);
-        let servo_max = self.registers.config.get("servopos.position_max").copied().unwrap_or(f64::NAN);
+        let timeout_mode = or_default(self.registers.settings.timeout_mode, 12.0) as i32;
+        let timeout_max = or_default(self.registers.settings.timeout_max_torque_nm, 5.0).max(0.0);
+        let max_velocity = or_default(self.registers.settings.max_velocity, 10.0);
+        let (servo_min, servo_max) = (self.registers.settings.position_min, self.registers.settings.position_max);
 
-        let max_voltage = conf(&self.registers, "servo.max_voltage", 54.0);
-        let fault_temperature = conf(&self.registers, "servo.fault_temperature", 75.0);
-        let velocity_derate = conf(&self.registers, "servo.max_velocity_derate", 2.0).max(1e-6);
+        let max_voltage = or_default(self.registers.settings.max_voltage, 54.0);
+        let fault_temperature = or_default(self.registers.settings.fault_temperature, 75.0);
+        let velocity_derate = or_default(self.registers.settings.max_velocity_derate, 2.0).max(1e-6);
         let supply = self.fault.supply_v.unwrap_or(p.supply_v);
         let c = self.registers.command;
         let t = &mut self.registers.telemetry;
@@ -726,7 +724,7 @@ mod tests {
     #[test]
     fn position_mode_tracks_and_limits_torque_with_code_102() {
         let mut s = SimServo::new(11, ActuatorParams::default());
-        s.registers.config.insert("servo.default_timeout_s".into(), 10.0);
+        s.registers.set_config("servo.default_timeout_s", 10.0);
         let (mut x, mut v) = (0.0, 0.0);
         s.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(std::f64::consts::TAU * 0.1), ..Default::default() })), 0);
         run(&mut s, 0, 500, &mut x, &mut v, 0.005);
@@ -766,7 +764,7 @@ mod tests {
     #[test]
     fn velocity_and_accel_limits_shape_the_setpoint() {
         let mut s = SimServo::new(11, ActuatorParams::default());
-        s.registers.config.insert("servo.default_timeout_s".into(), 10.0);
+        s.registers.set_config("servo.default_timeout_s", 10.0);
         let (mut x, mut v) = (0.0, 0.0);
         s.step(0, 0.001, 0.0, 0.0);
         let tau = std::f64::consts::TAU;
@@ -781,7 +779,7 @@ mod tests {
     #[test]
     fn a_velocity_limit_alone_settles_at_the_target_without_chatter() {
         let mut s = SimServo::new(11, ActuatorParams::default());
-        s.registers.config.insert("servo.default_timeout_s".into(), 10.0);
+        s.registers.set_config("servo.default_timeout_s", 10.0);
         let (mut x, mut v) = (0.0, 0.0);
         s.step(0, 0.001, 0.0, 0.0);
         s.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(0.1 * std::f64::consts::TAU), velocity_limit_rad_s: Some(std::f64::consts::TAU), ..Default::default() })), 0);
@@ -799,7 +797,7 @@ mod tests {
     #[test]
     fn negative_limits_mean_no_limit_and_do_not_panic() {
         let mut s = SimServo::new(11, ActuatorParams::default());
-        s.registers.config.insert("servo.pid_position.ilimit".into(), -1.0);
+        s.registers.set_config("servo.pid_position.ilimit", -1.0);
         s.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(1.0), ..Default::default() })), 0);
         // straight through the codec: moteus allows negative limits
         let mut f = quad_can::CanFdFrame::new();
@@ -925,14 +923,14 @@ mod tests {
         assert!(read(&s).abs() <= turn / 2.0 + 1e-6);
         console(&mut s, "d cfg-set-output 0.3", 5);
         assert!((read(&s) - 0.3).abs() < 1e-5);
-        let offset = s.registers.config["motor_position.output.offset"];
+        let offset = s.registers.config()["motor_position.output.offset"];
         assert!(offset.abs() <= turn / 2.0 + 1e-6 && offset != 0.0, "{offset}");
         // the true output never moved; a later step reads it through the new zero
         s.step(1_000_000, 0.001, truth, 0.0);
         assert!((read(&s) - 0.3).abs() < 1e-5);
         // after a power cycle with that offset stored: 0.3 again, up to whole rotor turns
         let mut p = SimServo::new(11, ActuatorParams::default());
-        p.registers.config.insert("motor_position.output.offset".into(), offset);
+        p.registers.set_config("motor_position.output.offset", offset);
         p.step(0, 0.001, truth, 0.0);
         let k = (read(&p) - 0.3) / turn;
         assert!((k - k.round()).abs() < 1e-3, "{}", read(&p));
@@ -942,9 +940,9 @@ mod tests {
     fn commanded(t: PositionTarget, x: f64, until_ms: u64, config: &[(&str, f64)]) -> SimServo {
         let mut s = SimServo::new(11, ActuatorParams::default());
         for (k, v) in config {
-            s.registers.config.insert(k.to_string(), *v);
+            s.registers.set_config(k, *v);
         }
-        s.registers.config.insert("servo.default_timeout_s".into(), 10.0);
+        s.registers.set_config("servo.default_timeout_s", 10.0);
         s.step(0, 0.001, x, 0.0);
         s.on_frame(&frame(ServoCommand::Position(t)), 1);
         for k in 1..=until_ms {
@@ -1108,7 +1106,7 @@ mod tests {
     fn per_command_limits_resolve_as_the_firmware_prepares_them() {
         let mut s = SimServo::new(11, ActuatorParams::default());
         for (k, v) in [("servo.default_velocity_limit", 5.0), ("servo.default_accel_limit", 10.0), ("servo.max_velocity", 8.0), ("servo.default_timeout_s", 10.0)] {
-            s.registers.config.insert(k.into(), v);
+            s.registers.set_config(k, v);
         }
         s.step(0, 0.001, 0.0, 0.0);
         let rev = |r: f64| r * std::f64::consts::TAU;
@@ -1155,7 +1153,7 @@ mod tests {
     #[test]
     fn a_stop_position_holds_the_setpoint_and_with_a_limit_faults_45() {
         let mut s = SimServo::new(11, ActuatorParams::default());
-        s.registers.config.insert("servo.default_timeout_s".into(), 10.0);
+        s.registers.set_config("servo.default_timeout_s", 10.0);
         s.step(0, 0.001, 0.0, 0.0);
         let p0 = s.registers.telemetry.position as f64;
         // velocity mode (no position) towards a stop 0.01 rev away, no limits
@@ -1269,7 +1267,7 @@ mod firmware_rules {
         s.step(61_000_000, 0.001, 0.0, 3.0);
         assert_eq!((s.torque_nm, s.registers.telemetry.fault), (-5.0, codes::LIMIT_MAX_TORQUE));
         // servo.timeout_mode 0: no torque at all
-        s.registers.config.insert("servo.timeout_mode".into(), 0.0);
+        s.registers.set_config("servo.timeout_mode", 0.0);
         s.step(62_000_000, 0.001, 0.0, 3.0);
         assert_eq!(s.torque_nm, 0.0);
     }
@@ -1288,7 +1286,7 @@ mod firmware_rules {
     #[test]
     fn a_nan_default_timeout_disables_the_watchdog() {
         let mut s = SimServo::new(11, ActuatorParams::default());
-        s.registers.config.insert("servo.default_timeout_s".into(), f64::NAN);
+        s.registers.set_config("servo.default_timeout_s", f64::NAN);
         send(&mut s, ServoCommand::Position(PositionTarget { position_rad: Some(0.0), ..Default::default() }), 0);
         s.step(10_000_000_000, 0.001, 0.0, 0.0);
         assert_eq!(s.registers.telemetry.mode, Mode::Position);

@@ -294,7 +294,7 @@ pub(crate) fn build_sim(cfg: &quad_config::RobotConfig, params: &ControlParams, 
     for s in &sim.servos {
         let mut s = s.borrow_mut();
         for c in &cfg.servo.conf_set {
-            s.registers.config.insert(c.key.clone(), c.value);
+            s.registers.set_config(&c.key, c.value);
         }
     }
     sim.set_frame_bounds(&params.bounds);

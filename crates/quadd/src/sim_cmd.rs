@@ -73,7 +73,7 @@ pub fn run(config: Option<&Path>, cmd: SimCommand) -> Result<String, String> {
         for s in &sim.servos {
             let mut s = s.borrow_mut();
             for c in &cfg.servo.conf_set {
-                s.registers.config.insert(c.key.clone(), c.value);
+                s.registers.set_config(&c.key, c.value);
             }
         }
         sim
