@@ -31,16 +31,6 @@ pub struct Patch {
     pub height_m: f64,
 }
 
-/// The legs' links as capsules of this radius, m: an estimate of their tubes
-/// (the URDF models only the feet and the chassis' box).
-pub const LINK_RADIUS_M: f32 = 0.015;
-
-/// Collision groups: the ground's colliders, the legs' links (which touch only the
-/// ground), and the rest (the chassis, the feet).
-const GROUND: Group = Group::GROUP_1;
-const LINKS: Group = Group::GROUP_2;
-const BODY: Group = Group::GROUP_3;
-
 /// How the world starts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WorldSetup {
@@ -182,7 +172,6 @@ impl RobotWorld {
             .map(|(half, at)| {
                 let b = ColliderBuilder::cuboid(half[0] as f32, half[1] as f32, half[2] as f32)
                     .translation(Vec3::new(at[0] as f32, at[1] as f32, at[2] as f32))
-                    .collision_groups(InteractionGroups::new(GROUND, Group::ALL, InteractionTestMode::And))
                     .friction(setup.friction as f32)
                     .friction_combine_rule(CoefficientCombineRule::Min)
                     .restitution(0.0);
@@ -197,15 +186,7 @@ impl RobotWorld {
         let chassis = bodies.insert(chassis_builder.translation(Vec3::new(0.0, 0.0, setup.chassis_height as f32)).additional_mass_properties(base_mass).can_sleep(false));
         // the chassis' collision box, as the URDF gives it (the body can hit the ground)
         if let Some((size, at)) = &model.chassis_box {
-            colliders.insert_with_parent(
-                ColliderBuilder::cuboid(size[0] as f32 / 2.0, size[1] as f32 / 2.0, size[2] as f32 / 2.0).position(pose(at)).density(0.0).friction(0.5).collision_groups(InteractionGroups::new(
-                    BODY,
-                    Group::ALL,
-                    InteractionTestMode::And,
-                )),
-                chassis,
-                &mut bodies,
-            );
+            colliders.insert_with_parent(ColliderBuilder::cuboid(size[0] as f32 / 2.0, size[1] as f32 / 2.0, size[2] as f32 / 2.0).position(pose(at)).density(0.0).friction(0.5), chassis, &mut bodies);
         }
 
         let mut links = [[chassis; JOINTS]; LEGS];
@@ -233,24 +214,6 @@ impl RobotWorld {
                 rj.data.set_local_frame1(Pose::from_parts(v3(&joint.origin.trans), quat(&joint.origin.rot) * ra));
                 rj.data.set_local_frame2(Pose::from_parts(Vec3::ZERO, ra));
                 joints[l][j] = multibody_joints.insert(parent, body, rj, true).expect("a tree");
-                // the upper and lower links as capsules (the URDF gives them no geometry):
-                // a knee or a shin that meets the ground is a contact, so kneeling shows.
-                // The lower one stops short of the foot, which stays the only contact at the sole.
-                let segment = match j {
-                    1 => leg.chain.joints.get(2).map(|k| (Vec3::ZERO, v3(&k.origin.trans))),
-                    2 => {
-                        let tip = v3(&leg.chain.tip_offset.trans);
-                        let back = (leg.foot_radius as f32 + LINK_RADIUS_M).min(0.5 * tip.length());
-                        Some((Vec3::ZERO, tip - tip.normalize_or_zero() * back))
-                    }
-                    _ => None,
-                };
-                if let Some((a, b)) = segment {
-                    // (against the ground only: each pair the broad phase tracks costs physics
-                    // time, and legs this far apart do not reach each other or the body's box)
-                    let groups = InteractionGroups::new(LINKS, GROUND, InteractionTestMode::And);
-                    colliders.insert_with_parent(ColliderBuilder::capsule_from_endpoints(a, b, LINK_RADIUS_M).density(0.0).friction(0.5).restitution(0.0).collision_groups(groups), body, &mut bodies);
-                }
                 links[l][j] = body;
                 axes[l][j] = axis;
                 parent = body;
@@ -258,13 +221,7 @@ impl RobotWorld {
             // the foot sphere on the lower link
             let off = v3(&leg.chain.tip_offset.trans);
             feet[l] = colliders.insert_with_parent(
-                ColliderBuilder::ball(leg.foot_radius as f32)
-                    .density(0.0)
-                    .translation(off)
-                    .friction(setup.friction as f32)
-                    .friction_combine_rule(CoefficientCombineRule::Min)
-                    .restitution(0.0)
-                    .collision_groups(InteractionGroups::new(BODY, Group::ALL, InteractionTestMode::And)),
+                ColliderBuilder::ball(leg.foot_radius as f32).density(0.0).translation(off).friction(setup.friction as f32).friction_combine_rule(CoefficientCombineRule::Min).restitution(0.0),
                 parent,
                 &mut bodies,
             );

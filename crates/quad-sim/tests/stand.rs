@@ -353,38 +353,3 @@ fn a_broadcast_stop_stops_every_servo_on_the_bus() {
         assert_eq!(h.last.unwrap().0.mode, Mode::Stopped, "servo {i}");
     }
 }
-
-/// The legs' links collide: on the stand just above the ground, a leg swung
-/// down with its knee first meets the ground with its knee (the shin's capsule),
-/// not with its foot, and stops there instead of passing through.
-#[test]
-fn a_knee_meets_the_ground_instead_of_passing_through_it() {
-    let m = model();
-    let chain = &m.legs[0].chain;
-    // leg 1's knee and sole in the chassis frame at joint angles q
-    let knee = |q: [f64; 3]| chain.joints[0].transform(q[0]).compose(&chain.joints[1].transform(q[1])).compose(&chain.joints[2].transform(q[2])).trans;
-    let sole = |q: [f64; 3]| m.legs[0].shoulder + m.legs[0].fk(&nalgebra::Vector3::from(q));
-    // the knee folded (its stop is at 0.622 rad) and the thigh turned so that the
-    // knee is the leg's lowest point, the foot tucked up well above it
-    let upper = chain.joints[1].limit;
-    let kneel = (0..=100).map(|k| [0.0, upper.lower + (upper.upper - upper.lower) * k as f64 / 100.0, 0.70]).max_by(|a, b| (sole(*a).z - knee(*a).z).total_cmp(&(sole(*b).z - knee(*b).z))).unwrap();
-    assert!(sole(kneel).z > knee(kneel).z + 0.05, "{kneel:?}");
-    let mut q = stand_q(&m);
-    q[0] = kneel;
-    // the chassis fixed so that, at this pose, the knee would sit 4 cm below the ground
-    // (the capsule's radius above the knee joint's axis)
-    let height = -knee(kneel).z - 0.04;
-    let mut start = q;
-    start[0][1] = if kneel[1] - 0.6 > upper.lower { kneel[1] - 0.6 } else { kneel[1] + 0.6 };
-    let mut ls = lockstep(WorldSetup { on_stand: true, chassis_height: height, initial_q: start, ..Default::default() });
-    let cmds = hold(&q);
-    for _ in 0..800 {
-        ls.cycle(&cmds).unwrap();
-    }
-    let s = ls.sim.state();
-    let w = |p: nalgebra::Vector3<f64>| (s.chassis_attitude * p + s.chassis_position).z;
-    let (k, f) = (w(knee(s.q[0])), w(sole(s.q[0])));
-    assert!(f > k + 0.03, "the knee is the lowest point: knee {k}, foot {f}");
-    assert!(k > -0.005, "the knee stays on the ground, not 4 cm into it: {k}");
-    assert!((s.q[0][1] - kneel[1]).abs() > 0.05, "so the thigh could not reach its command: {} vs {}", s.q[0][1], kneel[1]);
-}
