@@ -14,6 +14,8 @@ use moteus_protocol::{
 /// the register is unknown, or known but the value cannot be written.
 pub const ERROR_UNKNOWN_REGISTER: u32 = 1;
 pub const ERROR_NOT_WRITEABLE: u32 = 2;
+/// moteus_controller.cc's answer to a mode it does not have.
+pub const ERROR_INVALID_MODE: u32 = 3;
 
 /// The broadcast id: every servo on the bus takes the frame.
 pub const BROADCAST_ID: u8 = 0x7f;
@@ -145,6 +147,9 @@ pub fn encode_reply(own_id: u8, req: &ServerRequest<'_>, read: impl Fn(u16) -> O
     while i < reads.len() {
         let (start, res) = reads[i];
         if read(start).is_none() {
+            if w.remaining() < 7 {
+                break;
+            }
             w.write_u8(READ_ERROR);
             w.write_varuint(start as u32);
             w.write_varuint(ERROR_UNKNOWN_REGISTER);
@@ -161,6 +166,26 @@ pub fn encode_reply(own_id: u8, req: &ServerRequest<'_>, read: impl Fn(u16) -> O
             Resolution::Int32 => REPLY_INT32,
             _ => REPLY_FLOAT,
         };
+        // a group that does not fit what is left of the frame is not begun (the firmware
+        // stops adding subframes, rather than leave a header without its values)
+        let size = match res {
+            Resolution::Int8 => 1,
+            Resolution::Int16 => 2,
+            _ => 4,
+        };
+        let varuint_len = |v: u32| {
+            if v < 0x80 {
+                1
+            } else if v < 0x4000 {
+                2
+            } else {
+                3
+            }
+        };
+        let needed = 1 + if count <= 3 { 0 } else { varuint_len(count as u32) } + varuint_len(start as u32) + count * size;
+        if w.remaining() < needed {
+            break;
+        }
         if count <= 3 {
             w.write_u8(base | count as u8);
         } else {

@@ -997,9 +997,7 @@ impl Controller {
             let rad = self.reference_angles()[l][j];
             DiagAction::SetOutput { position_rev: turns(rad) }
         } else {
-            let b = &self.p.bounds[servo.index()];
-            let (a, c) = (turns(b.lower_rad), turns(b.upper_rad));
-            let (lo, hi) = if clear { (f64::NAN, f64::NAN) } else { (a.min(c), a.max(c)) };
+            let (lo, hi) = if clear { (f64::NAN, f64::NAN) } else { self.p.servo_limits_rev(servo) };
             if next.is_multiple_of(2) { DiagAction::ConfSet { key: ConfKey::PositionMin, value: lo } } else { DiagAction::ConfSet { key: ConfKey::PositionMax, value: hi } }
         };
         DiagRequest { seq: self.diag_seq, servo, action }

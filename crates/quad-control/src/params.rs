@@ -74,6 +74,18 @@ fn rad(p: &[[f64; JOINTS_PER_LEG]; LEGS]) -> LegAngles {
 }
 
 impl ControlParams {
+    /// The servo-side position limits homing sets (`servopos.position_min/max`, output
+    /// revolutions): the URDF's bounds widened by the measurement margin, through the
+    /// servo's direction. A knee resting in its stop may read a count past the bound,
+    /// and starting control outside these limits is the firmware's fault 39.
+    pub fn servo_limits_rev(&self, servo: quad_config::ServoId) -> (f64, f64) {
+        let e = self.map.get(servo);
+        let b = &self.bounds[servo.index()];
+        let turns = |rad: f64| e.direction as f64 * rad / std::f64::consts::TAU;
+        let (a, c) = (turns(b.lower_rad - b.margin_rad), turns(b.upper_rad + b.margin_rad));
+        (a.min(c), a.max(c))
+    }
+
     /// Builds the parameters and the robot model from a configuration and its URDF.
     pub fn new(cfg: &RobotConfig, urdf: &urdf_rs::Robot) -> Result<(ControlParams, RobotModel), ParamsError> {
         let bounds = cfg.joint_limits(urdf)?;

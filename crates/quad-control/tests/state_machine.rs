@@ -120,7 +120,7 @@ fn stand_homes_then_stands_up_and_sit_returns_to_idle() {
             }
             (12.., DiagAction::ConfSet { key, value }) => {
                 let b = &params.bounds[d.servo.index()];
-                let (a, z) = (e.direction as f64 * b.lower_rad / std::f64::consts::TAU, e.direction as f64 * b.upper_rad / std::f64::consts::TAU);
+                let (a, z) = (e.direction as f64 * (b.lower_rad - b.margin_rad) / std::f64::consts::TAU, e.direction as f64 * (b.upper_rad + b.margin_rad) / std::f64::consts::TAU);
                 let want = if key == ConfKey::PositionMin { a.min(z) } else { a.max(z) };
                 assert_eq!(value, want);
                 assert_eq!(key, if k % 2 == 0 { ConfKey::PositionMin } else { ConfKey::PositionMax });
@@ -136,8 +136,10 @@ fn stand_homes_then_stands_up_and_sit_returns_to_idle() {
     assert!((rev(2) - 0.099).abs() < 1e-4, "servo 13: the knee's stop, 0.099 turn: {}", rev(2));
     assert!((rev(5) - 0.099).abs() < 1e-4, "servo 23 (direction −1): the stop reads +0.099 turn: {}", rev(5));
     assert!((rev(3) + 0.056).abs() < 1e-9, "servo 21: the left shoulder, −0.056 turn: {}", rev(3));
-    // servopos limits of servo 13: the knee's URDF bounds [0.622, 2.620] rad = [0.099, 0.417] turn
-    assert!((rev(12 + 4) - 0.0990).abs() < 1e-4 && (rev(12 + 5) - 0.4170).abs() < 1e-4, "{} {}", rev(16), rev(17));
+    // servopos limits of servo 13: the knee's URDF bounds [0.622, 2.620] rad = [0.099, 0.417] turn,
+    // widened by the configured margin (0.05 rad = 0.008 turn)
+    let m = params.bounds[2].margin_rad / std::f64::consts::TAU;
+    assert!((rev(12 + 4) - (0.0990 - m)).abs() < 1e-4 && (rev(12 + 5) - (0.4170 + m)).abs() < 1e-4, "{} {}", rev(16), rev(17));
     // the re-zeroed joints read what homing set; the stand reached its height
     let out = p.run(&mut c, 0.5);
     assert!((out.record.estimate.height_m - params.stand.height_m).abs() < 1e-3, "{}", out.record.estimate.height_m);

@@ -153,6 +153,16 @@ impl EmulatedServo {
         &self.config
     }
 
+    /// The encoder's configuration changed: the position is latched again (home
+    /// state 1), and under a control loop that applies voltage it is fault 41.
+    fn encoder_changed(&mut self) {
+        self.pending_rezero = Some(Rezero::Relatch);
+        let voltage_applied = matches!(self.telemetry.mode, Mode::Position | Mode::ZeroVelocity | Mode::StayWithin) || (self.telemetry.mode == Mode::Timeout && self.settings.timeout_mode != 0.0);
+        if voltage_applied {
+            (self.telemetry.mode, self.telemetry.fault) = (Mode::Fault, 41);
+        }
+    }
+
     /// Sets one configuration value (as `conf set` does, unchecked).
     pub fn set_config(&mut self, key: &str, value: f64) {
         self.config.insert(key.to_string(), value);
@@ -215,7 +225,7 @@ impl EmulatedServo {
         match reg {
             0x000 => {
                 // a mode the firmware does not have is a write error, not a stop (moteus_controller.cc)
-                let mode = Mode::try_from(v as u8).ok().filter(|_| v >= 0.0 && v.fract() == 0.0).ok_or(quad_can::server::ERROR_NOT_WRITEABLE)?;
+                let mode = Mode::try_from(v as u8).ok().filter(|_| v >= 0.0 && v.fract() == 0.0).ok_or(quad_can::server::ERROR_INVALID_MODE)?;
                 // A mode write starts a new command: unspecified registers take their defaults.
                 *c = PositionRegisters::default();
                 effects.commanded_mode = Some(mode);
@@ -232,8 +242,11 @@ impl EmulatedServo {
             0x029 => c.accel_limit = v,
             0x02b => c.ilimit_scale = v,
             // set output nearest / exact (moteus_controller.cc): act at once, whatever the mode
+            0x130 | 0x131 if !v.is_finite() => return Err(quad_can::server::ERROR_NOT_WRITEABLE),
             0x130 => self.pending_rezero = Some(Rezero::Nearest(v as f64)),
             0x131 => self.pending_rezero = Some(Rezero::Exact(v as f64)),
+            // a register that reads but does not write, or none at all
+            _ if self.read_register(reg).is_some() => return Err(quad_can::server::ERROR_NOT_WRITEABLE),
             _ => return Err(quad_can::server::ERROR_UNKNOWN_REGISTER),
         }
         Ok(())
@@ -334,9 +347,8 @@ impl EmulatedServo {
                 (Ok(kind), Some(v)) => {
                     let v = if kind == ConfKind::Int { v.trunc() } else { v };
                     self.set_config(key, v);
-                    // the encoder's configuration changed under a running control loop: fault 41
-                    if key.starts_with("motor_position.") && !matches!(self.telemetry.mode, Mode::Stopped | Mode::Fault) {
-                        (self.telemetry.mode, self.telemetry.fault) = (Mode::Fault, 41);
+                    if key.starts_with("motor_position.") {
+                        self.encoder_changed();
                     }
                     "OK\r\n".into()
                 }
@@ -373,6 +385,7 @@ impl EmulatedServo {
                 if let Some(c) = &self.stored {
                     self.config = c.clone();
                     self.settings = Settings::from_config(&self.config);
+                    self.encoder_changed();
                 }
                 "OK\r\n".into()
             }
@@ -382,6 +395,7 @@ impl EmulatedServo {
                 self.settings = Settings::from_config(&self.config);
                 "OK\r\n".into()
             }
+            ["conf", "set", ..] => "ERR error setting\r\n".into(),
             ["conf", ..] => "ERR unknown subcommand\r\n".into(),
             // board_debug.cc: cfg-set-output edits motor_position.output.offset, then applies nearest
             ["d", "cfg-set-output", rest @ ..] if rest.len() <= 1 => match rest.first().map_or(Some(0.0), |v| number(v)) {
@@ -527,6 +541,7 @@ pub struct Settings {
     pub timeout_mode: f64,
     pub timeout_max_torque_nm: f64,
     pub max_voltage: f64,
+    pub max_current_a: f64,
     pub fault_temperature: f64,
     pub position_min: f64,
     pub position_max: f64,
@@ -552,6 +567,7 @@ impl Settings {
             timeout_mode: g("servo.timeout_mode"),
             timeout_max_torque_nm: g("servo.timeout_max_torque_Nm"),
             max_voltage: g("servo.max_voltage"),
+            max_current_a: g("servo.max_current_A"),
             fault_temperature: g("servo.fault_temperature"),
             position_min: g("servopos.position_min"),
             position_max: g("servopos.position_max"),
@@ -572,8 +588,11 @@ pub enum Rezero {
     /// nearest X among those one rotor turn apart that its encoder allows.
     Nearest(f64),
     /// `d cfg-set-output [X]`: `motor_position.output.offset` set so that the output
-    /// reads X, then nearest X (so it reads X, and does again after a power-up).
+    /// reads X, then nearest X (after a power-up it reads X again up to whole rotor turns).
     CfgSetOutput(f64),
+    /// An encoder setting changed (`conf set motor_position.*`, `conf load`): the
+    /// reading latched again modulo a rotor turn, home state 1 (motor_position.h).
+    Relatch,
 }
 
 /// How a configuration value prints (`conf get`, `conf enumerate`).

@@ -283,7 +283,19 @@ impl SimServo {
         // what the rotor's encoder knows (the output modulo a rotor turn) plus the
         // configured offset; nearest x among the readings whole rotor turns from it
         let nearest = |x: f64, base: f64| base + ((x - base) / turn).round() * turn;
+        if r == Rezero::Relatch {
+            // the encoder's configuration changed: the reading is latched again modulo a rotor
+            // turn with the new offset, and the output is relative again (home state 1)
+            let latched = true_pos + offset * sign;
+            let latched = latched - (latched / turn).round() * turn;
+            self.offset_rev = latched - true_pos;
+            self.registers.telemetry.position = latched as f32;
+            self.setpoint_pos += latched - reading;
+            self.registers.telemetry.home_state = 1;
+            return;
+        }
         let new_reading = match r {
+            Rezero::Relatch => unreachable!("handled above"),
             Rezero::Exact(x) => x,
             Rezero::Nearest(x) => nearest(x, true_pos + offset * sign),
             Rezero::CfgSetOutput(x) => {
@@ -299,6 +311,14 @@ impl SimServo {
         self.setpoint_pos += d;
         if let Some(t) = self.target.as_mut() {
             *t += d;
+        }
+        if let Some(sp) = self.prepared.stop.as_mut() {
+            *sp += d;
+        }
+        // (a command already received, not yet applied, was meant in the old frame; NaN stays NaN)
+        if let Some((_, cmd, _)) = self.pending.as_mut() {
+            cmd.position += d as f32;
+            cmd.stop_position += d as f32;
         }
         self.registers.telemetry.home_state = 2;
     }
@@ -324,7 +344,16 @@ impl SimServo {
         }
         let mut fx = FrameEffects::default();
         let before = self.registers.command;
+        let mode_before = self.registers.telemetry.mode;
         let req = self.registers.receive(frame, &mut fx);
+        // the console stopped or faulted it (`d stop`, fault 41): at once, whatever was under way
+        let m = self.registers.telemetry.mode;
+        if m != mode_before && matches!(m, Mode::Stopped | Mode::Fault) {
+            self.entering = None;
+            if fx.commanded_mode.is_none() {
+                self.pending = None;
+            }
+        }
         let broken = match (fx.commanded_mode, &self.bounds) {
             (Some(Mode::Position), Some(b)) => b.check(&self.registers.command),
             (Some(Mode::ZeroVelocity), Some(_)) => {
@@ -350,60 +379,86 @@ impl SimServo {
         req.map(|r| self.registers.reply(&r))
     }
 
+    /// Fault 48 (servo-side limits beyond ±32768 rev) or 39 (the output outside them),
+    /// as the firmware checks on every change into position control (bldc_servo.cc).
+    fn position_entry_fault(&self) -> Option<i8> {
+        let (lo, hi) = (self.registers.settings.position_min, self.registers.settings.position_max);
+        let p = self.registers.telemetry.position as f64;
+        if lo.abs() > 32768.0 || hi.abs() > 32768.0 {
+            Some(codes::INVALID_LIMITS)
+        } else if (lo.is_finite() && p < lo) || (hi.is_finite() && p > hi) {
+            Some(codes::START_OUTSIDE_LIMIT)
+        } else {
+            None
+        }
+    }
+
+    /// Enters `mode` from another active mode or at the end of enabling: position
+    /// control checks its limits and takes its setpoint from the output, as the
+    /// firmware clears the position loop on a mode change.
+    fn enter(&mut self, mode: Mode) {
+        if mode == Mode::Position
+            && let Some(code) = self.position_entry_fault()
+        {
+            (self.registers.telemetry.mode, self.registers.telemetry.fault) = (Mode::Fault, code);
+            self.target = None;
+            return;
+        }
+        if self.registers.telemetry.mode != mode {
+            self.setpoint_pos = self.registers.telemetry.position as f64;
+            self.setpoint_vel = 0.0;
+            self.integral = 0.0;
+        }
+        self.registers.telemetry.mode = mode;
+    }
+
     fn command(&mut self, mode: Mode, now_ns: u64) {
         let c = self.registers.command;
         let prepared = Self::prepare(&self.registers, &c);
-        let t = &mut self.registers.telemetry;
-        let faulted = t.mode == Mode::Fault || self.fault.fault_code.is_some();
+        let faulted = self.registers.telemetry.mode == Mode::Fault || self.fault.fault_code.is_some();
         match mode {
             Mode::Stopped => {
                 // a stop clears faults and timeouts
+                let t = &mut self.registers.telemetry;
                 t.mode = Mode::Stopped;
                 t.fault = 0;
                 self.last_command_ns = None;
                 self.entering = None;
             }
             Mode::Position | Mode::ZeroVelocity | Mode::Brake if !faulted => {
-                let active = matches!(t.mode, Mode::Position | Mode::ZeroVelocity | Mode::Brake | Mode::Timeout | Mode::StayWithin);
-                if !active && self.entering.is_none() {
-                    // entering control (bldc_servo.cc): invalid servo-side limits are fault 48,
-                    // a position outside them fault 39; else enabling and calibration first
-                    let (lo, hi) = (self.registers.settings.position_min, self.registers.settings.position_max);
-                    let p = t.position as f64;
-                    if lo.abs() > 32768.0 || hi.abs() > 32768.0 {
-                        (t.mode, t.fault) = (Mode::Fault, codes::INVALID_LIMITS);
-                        return;
-                    }
-                    if (lo.is_finite() && p < lo) || (hi.is_finite() && p > hi) {
-                        (t.mode, t.fault) = (Mode::Fault, codes::START_OUTSIDE_LIMIT);
-                        return;
-                    }
-                    self.entering = Some((now_ns, mode));
-                    t.mode = Mode::Enabling;
-                }
-                if let Some((since, _)) = self.entering {
-                    self.entering = Some((since, mode));
-                } else if t.mode != Mode::Timeout {
-                    t.mode = mode;
-                }
+                let current = self.registers.telemetry.mode;
+                let active = matches!(current, Mode::Position | Mode::ZeroVelocity | Mode::Brake | Mode::Timeout | Mode::StayWithin);
                 self.target = (mode == Mode::Position && c.position.is_finite()).then_some(c.position as f64);
                 self.last_command_ns = Some(now_ns);
                 if mode == Mode::Position {
                     let mut p = prepared;
                     // a stop position with any limit: no valid use, the firmware faults (bldc_servo_control.h PrepareCommand)
                     if p.stop.is_some() && (p.velocity_limit.is_some() || p.accel_limit.is_some()) {
-                        t.mode = Mode::Fault;
-                        t.fault = codes::STOP_POSITION_DEPRECATED;
+                        let t = &mut self.registers.telemetry;
+                        (t.mode, t.fault) = (Mode::Fault, codes::STOP_POSITION_DEPRECATED);
                         self.target = None;
+                        self.entering = None;
+                        return;
                     }
                     // no position, a stop and a velocity: the velocity's sign moves towards the stop
                     if let Some(sp) = p.stop
                         && self.target.is_none()
                         && p.velocity != 0.0
                     {
-                        p.velocity = p.velocity.abs() * if sp > t.position as f64 { 1.0 } else { -1.0 };
+                        p.velocity = p.velocity.abs() * if sp > self.registers.telemetry.position as f64 { 1.0 } else { -1.0 };
                     }
                     self.prepared = p;
+                }
+                if let Some((since, _)) = self.entering {
+                    // still enabling: the mode it ends in is the latest commanded
+                    self.entering = Some((since, mode));
+                } else if !active {
+                    // from stopped: enabling and calibration first (modes 2–4, no torque)
+                    self.entering = Some((now_ns, mode));
+                    self.registers.telemetry.mode = Mode::Enabling;
+                } else if current != Mode::Timeout {
+                    // (only a stop leaves a timeout)
+                    self.enter(mode);
                 }
             }
             _ => {}
@@ -431,13 +486,14 @@ impl SimServo {
         // (a negative default is no limit too)
         let (mut vlim_s, alim_s) = (vlim.is_finite() && vlim >= 0.0, alim.is_finite() && alim >= 0.0);
         if vlim_s || alim_s {
-            let max_velocity = or_default(r.settings.max_velocity, 10.0);
+            // (a negative maximum from a hostile client is none: never a panic)
+            let max_velocity = or_default(r.settings.max_velocity, 10.0).max(0.0);
             vlim = if vlim_s { vlim.min(max_velocity) } else { max_velocity };
             vlim_s = true;
         }
         let mut velocity = if c.velocity.is_finite() { c.velocity as f64 } else { 0.0 };
         if vlim_s {
-            velocity = velocity.clamp(-vlim, vlim);
+            velocity = velocity.clamp(-vlim.max(0.0), vlim.max(0.0));
         }
         Prepared { velocity_limit: vlim_s.then_some(vlim), accel_limit: alim_s.then_some(alim), velocity, stop: c.stop_position.is_finite().then_some(c.stop_position as f64) }
     }
@@ -480,15 +536,15 @@ impl SimServo {
         // 10 hold position, 15 brake) and servo.timeout_max_torque_Nm (default 5 N·m)
         let timeout_mode = or_default(self.registers.settings.timeout_mode, 12.0) as i32;
         let timeout_max = or_default(self.registers.settings.timeout_max_torque_nm, 5.0).max(0.0);
-        let max_velocity = or_default(self.registers.settings.max_velocity, 10.0);
+        let max_velocity = or_default(self.registers.settings.max_velocity, 10.0).max(0.0);
         let (servo_min, servo_max) = (self.registers.settings.position_min, self.registers.settings.position_max);
 
         let max_voltage = or_default(self.registers.settings.max_voltage, 54.0);
         let fault_temperature = or_default(self.registers.settings.fault_temperature, 75.0);
         let velocity_derate = or_default(self.registers.settings.max_velocity_derate, 2.0).max(1e-6);
+        let max_current_a = self.registers.settings.max_current_a;
         let supply = self.fault.supply_v.unwrap_or(p.supply_v);
         let c = self.registers.command;
-        let t = &mut self.registers.telemetry;
         // encoder: quantised, with the output offset
         let pos = ((true_pos_rev + self.offset_rev) * p.counts_per_rev).round() / p.counts_per_rev;
         // enabling, calibrating, calibration complete: 1 ms each (an estimate: the
@@ -496,19 +552,18 @@ impl SimServo {
         // setpoint starting where the output is
         if let Some((since, mode)) = self.entering {
             let el = now_ns.saturating_sub(since);
-            t.mode = match el {
+            self.registers.telemetry.mode = match el {
                 0..1_000_000 => Mode::Enabling,
                 1_000_000..2_000_000 => Mode::Calibrating,
-                2_000_000..3_000_000 => Mode::CalibrationComplete,
-                _ => {
-                    self.entering = None;
-                    self.setpoint_pos = pos;
-                    self.setpoint_vel = 0.0;
-                    self.integral = 0.0;
-                    mode
-                }
+                _ => Mode::CalibrationComplete,
             };
+            if el >= 3_000_000 {
+                self.entering = None;
+                self.registers.telemetry.position = pos as f32;
+                self.enter(mode);
+            }
         }
+        let t = &mut self.registers.telemetry;
         let controlling = !matches!(t.mode, Mode::Stopped | Mode::Fault);
         let hard_fault = if let Some(code) = self.fault.fault_code {
             Some(code)
@@ -537,6 +592,9 @@ impl SimServo {
                 f64::INFINITY
             } else if c.watchdog_timeout > 0.0 {
                 c.watchdog_timeout as f64
+            } else if c.watchdog_timeout < 0.0 {
+                // (a negative timeout has already passed)
+                1e-12
             } else {
                 timeout_s
             };
@@ -617,29 +675,31 @@ impl SimServo {
                 let v_ref = self.setpoint_vel;
                 let e = self.setpoint_pos - pos;
                 let ils = if c.ilimit_scale.is_finite() { (c.ilimit_scale as f64).max(0.0) } else { 1.0 };
-                self.integral = (self.integral + ki * e * dt).clamp(-ilimit * ils, ilimit * ils);
+                let bound = ilimit * ils;
+                let bound = if bound.is_nan() { 0.0 } else { bound };
+                let integral = self.integral + ki * e * dt;
+                self.integral = if integral.is_finite() { integral.clamp(-bound, bound) } else { 0.0 };
                 let ff = if c.feedforward_torque.is_finite() { c.feedforward_torque as f64 } else { 0.0 };
                 let kps = if c.kp_scale.is_finite() { c.kp_scale as f64 } else { 1.0 };
                 let kds = if c.kd_scale.is_finite() { c.kd_scale as f64 } else { 1.0 };
                 let mut tau = kp * kps * e + kd * kds * (v_ref - vel_rev_s) + ff + self.integral;
-                // beyond servo.max_velocity, torque that speeds it up tapers to zero over
-                // servo.max_velocity_derate (bldc_servo_control.h limit_q_velocity), code 96
-                if vel_rev_s.abs() >= max_velocity && tau * vel_rev_s > 0.0 {
-                    let derate = 1.0 - (vel_rev_s.abs() - max_velocity) / velocity_derate;
-                    let cap = derate.clamp(0.0, 1.0) * p.peak_torque_nm;
-                    if tau.abs() > cap {
-                        tau = tau.signum() * cap;
-                    }
-                    if derate < 1.0 {
-                        fault_code = codes::LIMIT_MAX_VELOCITY;
-                    }
-                }
                 let cmd_max = if c.maximum_torque.is_finite() { c.maximum_torque as f64 } else { f64::INFINITY };
                 let limit = cmd_max.min(p.peak_torque_nm);
                 if tau.abs() > limit {
                     tau = tau.signum() * limit;
                     if cmd_max <= p.peak_torque_nm {
                         fault_code = codes::LIMIT_MAX_TORQUE;
+                    }
+                }
+                // beyond servo.max_velocity, current that speeds it up tapers to zero over
+                // servo.max_velocity_derate (bldc_servo_control.h limit_q_velocity): code 96
+                // when it clamps, over any other limit's code
+                if vel_rev_s.abs() >= max_velocity && tau * vel_rev_s > 0.0 {
+                    let derate = (1.0 - (vel_rev_s.abs() - max_velocity) / velocity_derate).clamp(0.0, 1.0);
+                    let cap = (derate * or_default(max_current_a, 100.0).max(0.0) * p.torque_per_amp).min(p.peak_torque_nm);
+                    if tau.abs() > cap {
+                        tau = tau.signum() * cap;
+                        fault_code = codes::LIMIT_MAX_VELOCITY;
                     }
                 }
                 tau
@@ -979,12 +1039,13 @@ mod tests {
         assert_eq!(s.registers.telemetry.mode, Mode::Stopped);
     }
 
-    /// Above servo.max_velocity the torque that speeds the output up tapers to zero
-    /// over servo.max_velocity_derate rev/s (limit_q_velocity), code 96; torque
-    /// against the motion is not limited.
+    /// Above servo.max_velocity the current that speeds the output up tapers from
+    /// servo.max_current_A to zero over servo.max_velocity_derate rev/s
+    /// (limit_q_velocity), code 96 when it clamps; against the motion, no limit.
     #[test]
     fn the_velocity_limit_tapers_torque_over_the_derate_band() {
-        let cfg = [("servo.max_velocity", 0.5), ("servo.max_velocity_derate", 0.4)];
+        // (the taper scales servo.max_current_A: 20 A is 34.2 N·m at the output)
+        let cfg = [("servo.max_velocity", 0.5), ("servo.max_velocity_derate", 0.4), ("servo.max_current_A", 20.0)];
         let mut s = commanded(PositionTarget { position_rad: Some(std::f64::consts::TAU * 100.0), ..Default::default() }, 0.0, 5, &cfg);
         let at = |s: &mut SimServo, v: f64, k: u64| {
             s.step(k * 1_000_000, 0.001, 0.0, v);
@@ -994,9 +1055,9 @@ mod tests {
         // below max_velocity: only the motor's envelope
         let (t0, c0) = at(&mut s, 0.4, 6);
         assert!((t0 - envelope(0.4)).abs() < 1e-6 && c0 != codes::LIMIT_MAX_VELOCITY, "{t0} {c0}");
-        // half-way through the band: half the torque (below the envelope there), code 96
+        // half-way through the band: half the current (below the envelope there), code 96
         let (t1, c1) = at(&mut s, 0.7, 7);
-        assert!((t1 - 0.5 * 32.3).abs() < 1e-6 && t1 < envelope(0.7) && c1 == codes::LIMIT_MAX_VELOCITY, "{t1} {c1}");
+        assert!((t1 - 0.5 * 20.0 * 0.09 * 19.0).abs() < 1e-6 && t1 < envelope(0.7) && c1 == codes::LIMIT_MAX_VELOCITY, "{t1} {c1}");
         let (t2, c2) = at(&mut s, 0.95, 8);
         assert!(t2 == 0.0 && c2 == codes::LIMIT_MAX_VELOCITY, "{t2}");
         // braking against the motion is not limited
@@ -1075,6 +1136,76 @@ mod tests {
         // against the motion: the full torque
         s.step(10_000_000, 0.001, 0.0, -0.9 * v_nl);
         assert!((s.torque_nm - 32.3).abs() < 1e-6, "{}", s.torque_nm);
+    }
+
+    /// What is under way when a fault or a stop comes does not resume: a stop
+    /// position with a limit sent from stopped ends in fault 45, not in control
+    /// once enabling is over; a console `d stop` during enabling stops it.
+    #[test]
+    fn faults_and_stops_cut_enabling_short() {
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        s.step(0, 0.001, 0.0, 0.0);
+        let mut cmd = moteus_protocol::command::PositionCommand::new();
+        cmd.position = Some(0.0);
+        cmd.stop_position = Some(0.05);
+        cmd.velocity_limit = Some(1.0);
+        let mut fmt = moteus_protocol::command::PositionFormat::default();
+        fmt.stop_position = moteus_protocol::Resolution::Float;
+        fmt.velocity_limit = moteus_protocol::Resolution::Float;
+        let mut f = quad_can::CanFdFrame::new();
+        f.arbitration_id = 0x000b;
+        cmd.serialize(&mut f, &fmt);
+        s.on_frame(&f, 1);
+        for k in 1..=6 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        assert_eq!((s.registers.telemetry.mode, s.registers.telemetry.fault, s.torque_nm), (Mode::Fault, codes::STOP_POSITION_DEPRECATED, 0.0));
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        s.step(0, 0.001, 0.0, 0.0);
+        s.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(0.0), ..Default::default() })), 1);
+        s.step(1_500_000, 0.001, 0.0, 0.0);
+        assert_eq!(s.registers.telemetry.mode, Mode::Calibrating);
+        console(&mut s, "d stop", 1_600_000);
+        for k in 2..=6 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        assert_eq!(s.registers.telemetry.mode, Mode::Stopped);
+    }
+
+    /// motor_position.h: changing the encoder's configuration latches the position
+    /// again, modulo a rotor turn with the new offset, home state 1 — a servo
+    /// re-provisioned after homing is not homed any more; in brake mode (no voltage
+    /// applied) it is no fault 41.
+    #[test]
+    fn an_encoder_setting_changed_latches_the_position_again() {
+        let truth = 0.1234567;
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        s.step(0, 0.001, truth, 0.0);
+        console(&mut s, "d exact 0.25", 1);
+        assert_eq!(s.registers.telemetry.home_state, 2);
+        console(&mut s, "conf set motor_position.output.offset 0.01", 2);
+        assert_eq!(s.registers.telemetry.home_state, 1);
+        let read = s.registers.telemetry.position as f64;
+        let k = (read - (truth + 0.01)) * 19.0;
+        assert!((k - k.round()).abs() < 1e-3 && read.abs() <= 1.0 / 38.0 + 1e-5, "{read}");
+        assert_eq!(s.registers.telemetry.mode, Mode::Stopped);
+        // in brake mode: re-latched, no fault
+        let mut f = quad_can::CanFdFrame::new();
+        f.arbitration_id = 0x000b;
+        {
+            let mut w = moteus_protocol::WriteCanData::new(&mut f);
+            w.write_u8(0x01);
+            w.write_varuint(0x000);
+            w.write_u8(15);
+        }
+        s.on_frame(&f, 3);
+        for k in 1..=4 {
+            s.step(k * 1_000_000, 0.001, truth, 0.0);
+        }
+        assert_eq!(s.registers.telemetry.mode, Mode::Brake);
+        console(&mut s, "conf set motor_position.output.offset 0.0", 5_000_000);
+        s.step(5_000_000, 0.001, truth, 0.0);
+        assert_eq!(s.registers.telemetry.mode, Mode::Brake);
     }
 
     /// moteus latches its output position at power-up modulo one rotor turn
@@ -1313,5 +1444,38 @@ mod zero_velocity {
         assert_eq!(s.registers.telemetry.mode, Mode::ZeroVelocity);
         // kd 10 N·m/(rev/s) × 0.5 × 0.4 rev/s
         assert!((s.torque_nm + 2.0).abs() < 1e-9, "{}", s.torque_nm);
+    }
+}
+
+/// Anything a client may send — frames of arbitrary bytes, console lines,
+/// configuration — never panics the emulated servo nor makes its torque non-finite.
+#[cfg(test)]
+mod hostile {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+        #[test]
+        fn arbitrary_frames_and_console_lines_never_panic(frames in prop::collection::vec((prop::collection::vec(any::<u8>(), 0..64), any::<bool>()), 1..40), x in -2.0f64..2.0, v in -5.0f64..5.0) {
+            let mut s = SimServo::new(11, ActuatorParams::default());
+            s.step(0, 0.001, x, v);
+            for (k, (bytes, console)) in frames.iter().enumerate() {
+                let mut f = quad_can::CanFdFrame::new();
+                f.arbitration_id = 0x800b;
+                if *console {
+                    // a console line: printable words from the bytes (conf set/get of any key, d …)
+                    let words = ["conf set ", "conf get ", "d exact ", "d nearest ", "d cfg-set-output ", "servo.max_velocity ", "servo.pid_position.ilimit ", "motor_position.output.offset ", "inf ", "nan ", "-1 ", "1e30 "];
+                    let line: String = bytes.iter().map(|b| words[*b as usize % words.len()]).collect::<String>() + "\n";
+                    f.size = moteus_protocol::diagnostic::write_client_to_server(1, &line.as_bytes()[..line.len().min(48)], &mut f.data);
+                } else {
+                    f.data[..bytes.len()].copy_from_slice(bytes);
+                    f.size = bytes.len() as u8;
+                }
+                let _ = s.on_frame(&f, k as u64 * 1_000_000);
+                s.step(k as u64 * 1_000_000 + 500_000, 0.001, x, v);
+                prop_assert!(s.torque_nm.is_finite(), "torque {} after frame {k}", s.torque_nm);
+            }
+        }
     }
 }

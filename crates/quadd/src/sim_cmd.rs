@@ -84,8 +84,14 @@ pub fn run(config: Option<&Path>, cmd: SimCommand) -> Result<String, String> {
         crate::run_cmd::build_sim(&cfg, &params, &model, &crate::scenario::World::default()).0
     };
     if homed {
-        for s in &sim.servos {
-            s.borrow_mut().rezero_to_truth();
+        // as homing leaves them: re-zeroed, and the servo-side limits homing sets
+        let (params, _) = quad_control::ControlParams::new(&cfg, &urdf).map_err(|e| e.to_string())?;
+        for (s, e) in sim.servos.iter().zip(params.map.entries()) {
+            let mut s = s.borrow_mut();
+            s.rezero_to_truth();
+            let (lo, hi) = params.servo_limits_rev(e.servo);
+            s.registers.set_config("servopos.position_min", lo);
+            s.registers.set_config("servopos.position_max", hi);
         }
     }
     let buses = cfg.servo_map().buses();
