@@ -26,6 +26,11 @@ pub struct PositionRegisters {
     pub accel_limit: f32,
     /// Register 0x02b: scales `servo.pid_position.ilimit`.
     pub ilimit_scale: f32,
+    /// Stay-within mode's bounds (0x040, 0x041), rev; NaN: none on that side. Its
+    /// feed-forward, scales, maximum torque, watchdog and ilimit scale (0x042–0x047)
+    /// share the fields above.
+    pub bounds_min: f32,
+    pub bounds_max: f32,
 }
 
 impl Default for PositionRegisters {
@@ -45,6 +50,8 @@ impl Default for PositionRegisters {
             velocity_limit: f32::NAN,
             accel_limit: f32::NAN,
             ilimit_scale: 1.0,
+            bounds_min: f32::NAN,
+            bounds_max: f32::NAN,
         }
     }
 }
@@ -206,7 +213,14 @@ impl EmulatedServo {
             0x027 => c.watchdog_timeout,
             0x028 => c.velocity_limit,
             0x029 => c.accel_limit,
-            0x02b => c.ilimit_scale,
+            0x02b | 0x047 => c.ilimit_scale,
+            0x040 => c.bounds_min,
+            0x041 => c.bounds_max,
+            0x042 => c.feedforward_torque,
+            0x043 => c.kp_scale,
+            0x044 => c.kd_scale,
+            0x045 => c.maximum_torque,
+            0x046 => c.watchdog_timeout,
             // model, firmware version, register map version (what this emulates), id, serial number
             0x100 => 0.0,
             0x101 => 0x0107 as f32,
@@ -240,7 +254,14 @@ impl EmulatedServo {
             0x027 => c.watchdog_timeout = v,
             0x028 => c.velocity_limit = v,
             0x029 => c.accel_limit = v,
-            0x02b => c.ilimit_scale = v,
+            0x02b | 0x047 => c.ilimit_scale = v,
+            0x040 => c.bounds_min = v,
+            0x041 => c.bounds_max = v,
+            0x042 => c.feedforward_torque = v,
+            0x043 => c.kp_scale = v,
+            0x044 => c.kd_scale = v,
+            0x045 => c.maximum_torque = v,
+            0x046 => c.watchdog_timeout = v,
             // set output nearest / exact (moteus_controller.cc): act at once, whatever the mode
             0x130 | 0x131 if !v.is_finite() => return Err(quad_can::server::ERROR_NOT_WRITEABLE),
             0x130 => self.pending_rezero = Some(Rezero::Nearest(v as f64)),
@@ -280,7 +301,7 @@ impl EmulatedServo {
             }
         }
         for &(r, v) in req.writes().iter().filter(|(r, _)| *r != 0) {
-            if !mode_ok && (0x020..=0x02f).contains(&r) {
+            if !mode_ok && ((0x020..=0x02f).contains(&r) || (0x040..=0x04f).contains(&r)) {
                 continue;
             }
             if let Err(code) = self.write_register(r, v, effects) {

@@ -397,7 +397,7 @@ impl SimServo {
     /// control checks its limits and takes its setpoint from the output, as the
     /// firmware clears the position loop on a mode change.
     fn enter(&mut self, mode: Mode) {
-        if mode == Mode::Position
+        if matches!(mode, Mode::Position | Mode::StayWithin)
             && let Some(code) = self.position_entry_fault()
         {
             (self.registers.telemetry.mode, self.registers.telemetry.fault) = (Mode::Fault, code);
@@ -425,7 +425,7 @@ impl SimServo {
                 self.last_command_ns = None;
                 self.entering = None;
             }
-            Mode::Position | Mode::ZeroVelocity | Mode::Brake if !faulted => {
+            Mode::Position | Mode::ZeroVelocity | Mode::Brake | Mode::StayWithin if !faulted => {
                 let current = self.registers.telemetry.mode;
                 let active = matches!(current, Mode::Position | Mode::ZeroVelocity | Mode::Brake | Mode::Timeout | Mode::StayWithin);
                 self.target = (mode == Mode::Position && c.position.is_finite()).then_some(c.position as f64);
@@ -723,6 +723,44 @@ impl SimServo {
                 } else {
                     tau
                 }
+            }
+            // stay within (13, bldc_servo_control.h): inside the bounds only the feed-forward
+            // torque; outside one, position control back to it at zero velocity
+            Mode::StayWithin => {
+                let (lo, hi) = (c.bounds_min as f64, c.bounds_max as f64);
+                let goal = if lo.is_finite() && pos < lo {
+                    Some(lo)
+                } else if hi.is_finite() && pos > hi {
+                    Some(hi)
+                } else {
+                    None
+                };
+                let ff = if c.feedforward_torque.is_finite() { c.feedforward_torque as f64 } else { 0.0 };
+                let mut tau = match goal {
+                    Some(g) => {
+                        let kps = if c.kp_scale.is_finite() { c.kp_scale as f64 } else { 1.0 };
+                        let kds = if c.kd_scale.is_finite() { c.kd_scale as f64 } else { 1.0 };
+                        let ils = if c.ilimit_scale.is_finite() { (c.ilimit_scale as f64).max(0.0) } else { 1.0 };
+                        let bound = ilimit * ils;
+                        let bound = if bound.is_nan() { 0.0 } else { bound };
+                        let integral = self.integral + ki * (g - pos) * dt;
+                        self.integral = if integral.is_finite() { integral.clamp(-bound, bound) } else { 0.0 };
+                        kp * kps * (g - pos) - kd * kds * vel_rev_s + ff + self.integral
+                    }
+                    None => {
+                        self.integral = 0.0;
+                        ff
+                    }
+                };
+                let cmd_max = if c.maximum_torque.is_finite() { c.maximum_torque as f64 } else { f64::INFINITY };
+                let limit = cmd_max.min(p.peak_torque_nm);
+                if tau.abs() > limit {
+                    tau = tau.signum() * limit;
+                    if cmd_max <= p.peak_torque_nm {
+                        fault_code = codes::LIMIT_MAX_TORQUE;
+                    }
+                }
+                tau
             }
             // brake (15): the windings shorted, the back-EMF's current against the motion
             Mode::Brake => {
@@ -1206,6 +1244,33 @@ mod tests {
         console(&mut s, "conf set motor_position.output.offset 0.0", 5_000_000);
         s.step(5_000_000, 0.001, truth, 0.0);
         assert_eq!(s.registers.telemetry.mode, Mode::Brake);
+    }
+
+    /// Stay-within mode (13): inside its bounds only the feed-forward torque;
+    /// outside one, position control back to it (registers 0x040–0x046).
+    #[test]
+    fn stay_within_mode_acts_only_outside_its_bounds() {
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        s.registers.set_config("servo.default_timeout_s", 10.0);
+        s.step(0, 0.001, 0.0, 0.0);
+        let mut cmd = moteus_protocol::command::StayWithinCommand::new();
+        cmd.lower_bound = Some(-0.1);
+        cmd.upper_bound = Some(0.1);
+        cmd.feedforward_torque = Some(0.5);
+        let mut f = quad_can::CanFdFrame::new();
+        f.arbitration_id = 0x000b;
+        cmd.serialize(&mut f, &moteus_protocol::command::StayWithinFormat::default());
+        s.on_frame(&f, 1);
+        for k in 1..=4 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        assert_eq!(s.registers.telemetry.mode, Mode::StayWithin);
+        s.step(5_000_000, 0.001, 0.05, 0.0);
+        assert!((s.torque_nm - 0.5).abs() < 1e-6, "inside: the feed-forward alone: {}", s.torque_nm);
+        s.step(6_000_000, 0.001, 0.15, 0.0);
+        assert!((s.torque_nm - (0.5 + 150.0 * (0.1 - 0.15))).abs() < 1e-3, "above: back down to 0.1: {}", s.torque_nm);
+        s.step(7_000_000, 0.001, -0.2, 0.0);
+        assert!(s.torque_nm > 14.0, "below: back up to -0.1: {}", s.torque_nm);
     }
 
     /// moteus latches its output position at power-up modulo one rotor turn
