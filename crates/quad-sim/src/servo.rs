@@ -219,6 +219,30 @@ pub struct SimServo {
     pub first_violation: Option<(u64, String)>,
 }
 
+/// The commanded maximum torque's strict clamp (and the actuator's peak), code 102
+/// when the commanded one binds (bldc_servo_control.h).
+fn limit_to_max_torque(tau: f64, maximum_torque: f32, peak_nm: f64, fault_code: &mut i8) -> f64 {
+    let cmd_max = if maximum_torque.is_finite() { maximum_torque as f64 } else { f64::INFINITY };
+    let limit = cmd_max.min(peak_nm);
+    if tau.abs() <= limit {
+        return tau;
+    }
+    if cmd_max <= peak_nm {
+        *fault_code = codes::LIMIT_MAX_TORQUE;
+    }
+    tau.signum() * limit
+}
+
+/// The position integrator: `increment` added, clamped to ±ilimit·ilimit_scale
+/// (pid.h; no anti-windup against the torque limit), never non-finite.
+fn integrate(integral: &mut f64, increment: f64, ilimit: f64, ilimit_scale: f32) {
+    let scale = if ilimit_scale.is_finite() { (ilimit_scale as f64).max(0.0) } else { 1.0 };
+    let bound = ilimit * scale;
+    let bound = if bound.is_nan() { 0.0 } else { bound };
+    let next = *integral + increment;
+    *integral = if next.is_finite() { next.clamp(-bound, bound) } else { 0.0 };
+}
+
 /// A configuration value, or `default` when it is unset (NaN).
 fn or_default(v: f64, default: f64) -> f64 {
     if v.is_nan() { default } else { v }
@@ -226,23 +250,8 @@ fn or_default(v: f64, default: f64) -> f64 {
 
 impl SimServo {
     pub fn new(id: u8, params: ActuatorParams) -> Self {
+        // (its configuration starts at the emulation's defaults, `moteus::CONFIG`)
         let mut registers = EmulatedServo::new(id);
-        // moteus defaults relevant here; `conf set` overrides them
-        for (k, v) in [
-            ("servo.pid_position.kp", 150.0),
-            ("servo.pid_position.ki", 0.0),
-            ("servo.pid_position.kd", 10.0),
-            ("servo.pid_position.ilimit", 0.0),
-            ("servo.default_timeout_s", 0.1),
-            ("servo.max_velocity", 10.0),
-            ("servo.default_velocity_limit", f64::NAN),
-            ("servo.default_accel_limit", f64::NAN),
-            ("servo.max_voltage", 54.0),
-            ("motor_position.rotor_to_output_ratio", 1.0 / 19.0),
-            ("motor_position.output.sign", 1.0),
-        ] {
-            registers.set_config(k, v);
-        }
         registers.telemetry.voltage = params.supply_v as f32;
         registers.telemetry.temperature = params.ambient_c as f32;
         SimServo {
@@ -674,23 +683,12 @@ impl SimServo {
                 }
                 let v_ref = self.setpoint_vel;
                 let e = self.setpoint_pos - pos;
-                let ils = if c.ilimit_scale.is_finite() { (c.ilimit_scale as f64).max(0.0) } else { 1.0 };
-                let bound = ilimit * ils;
-                let bound = if bound.is_nan() { 0.0 } else { bound };
-                let integral = self.integral + ki * e * dt;
-                self.integral = if integral.is_finite() { integral.clamp(-bound, bound) } else { 0.0 };
+                integrate(&mut self.integral, ki * e * dt, ilimit, c.ilimit_scale);
                 let ff = if c.feedforward_torque.is_finite() { c.feedforward_torque as f64 } else { 0.0 };
                 let kps = if c.kp_scale.is_finite() { c.kp_scale as f64 } else { 1.0 };
                 let kds = if c.kd_scale.is_finite() { c.kd_scale as f64 } else { 1.0 };
                 let mut tau = kp * kps * e + kd * kds * (v_ref - vel_rev_s) + ff + self.integral;
-                let cmd_max = if c.maximum_torque.is_finite() { c.maximum_torque as f64 } else { f64::INFINITY };
-                let limit = cmd_max.min(p.peak_torque_nm);
-                if tau.abs() > limit {
-                    tau = tau.signum() * limit;
-                    if cmd_max <= p.peak_torque_nm {
-                        fault_code = codes::LIMIT_MAX_TORQUE;
-                    }
-                }
+                tau = limit_to_max_torque(tau, c.maximum_torque, p.peak_torque_nm, &mut fault_code);
                 // beyond servo.max_velocity, current that speeds it up tapers to zero over
                 // servo.max_velocity_derate (bldc_servo_control.h limit_q_velocity): code 96
                 // when it clamps, over any other limit's code
@@ -740,11 +738,7 @@ impl SimServo {
                     Some(g) => {
                         let kps = if c.kp_scale.is_finite() { c.kp_scale as f64 } else { 1.0 };
                         let kds = if c.kd_scale.is_finite() { c.kd_scale as f64 } else { 1.0 };
-                        let ils = if c.ilimit_scale.is_finite() { (c.ilimit_scale as f64).max(0.0) } else { 1.0 };
-                        let bound = ilimit * ils;
-                        let bound = if bound.is_nan() { 0.0 } else { bound };
-                        let integral = self.integral + ki * (g - pos) * dt;
-                        self.integral = if integral.is_finite() { integral.clamp(-bound, bound) } else { 0.0 };
+                        integrate(&mut self.integral, ki * (g - pos) * dt, ilimit, c.ilimit_scale);
                         kp * kps * (g - pos) - kd * kds * vel_rev_s + ff + self.integral
                     }
                     None => {
@@ -752,14 +746,7 @@ impl SimServo {
                         ff
                     }
                 };
-                let cmd_max = if c.maximum_torque.is_finite() { c.maximum_torque as f64 } else { f64::INFINITY };
-                let limit = cmd_max.min(p.peak_torque_nm);
-                if tau.abs() > limit {
-                    tau = tau.signum() * limit;
-                    if cmd_max <= p.peak_torque_nm {
-                        fault_code = codes::LIMIT_MAX_TORQUE;
-                    }
-                }
+                tau = limit_to_max_torque(tau, c.maximum_torque, p.peak_torque_nm, &mut fault_code);
                 tau
             }
             // brake (15): the windings shorted, the back-EMF's current against the motion
@@ -980,6 +967,17 @@ mod tests {
         assert_eq!(s.registers.telemetry.home_state, 2);
     }
 
+    /// A frame that writes only the mode register.
+    fn mode_frame(mode: Mode) -> quad_can::CanFdFrame {
+        let mut f = quad_can::CanFdFrame::new();
+        f.arbitration_id = 0x000b;
+        let mut w = moteus_protocol::WriteCanData::new(&mut f);
+        w.write_u8(0x01); // write, int8, one register
+        w.write_varuint(0x000);
+        w.write_u8(mode as u8);
+        f
+    }
+
     fn console(s: &mut SimServo, text: &str, at_ns: u64) {
         let mut f = quad_can::CanFdFrame::new();
         f.arbitration_id = 0x000b;
@@ -1109,14 +1107,7 @@ mod tests {
     fn brake_mode_resists_motion_with_no_setpoint() {
         let mut s = SimServo::new(11, ActuatorParams::default());
         s.step(0, 0.001, 0.0, 0.0);
-        let mut f = quad_can::CanFdFrame::new();
-        f.arbitration_id = 0x000b;
-        {
-            let mut w = moteus_protocol::WriteCanData::new(&mut f);
-            w.write_u8(0x01);
-            w.write_varuint(0x000);
-            w.write_u8(15);
-        }
+        let f = mode_frame(Mode::Brake);
         s.on_frame(&f, 1);
         for k in 1..=4 {
             s.step(k * 1_000_000, 0.001, 0.0, 0.0);
@@ -1228,14 +1219,7 @@ mod tests {
         assert!((k - k.round()).abs() < 1e-3 && read.abs() <= 1.0 / 38.0 + 1e-5, "{read}");
         assert_eq!(s.registers.telemetry.mode, Mode::Stopped);
         // in brake mode: re-latched, no fault
-        let mut f = quad_can::CanFdFrame::new();
-        f.arbitration_id = 0x000b;
-        {
-            let mut w = moteus_protocol::WriteCanData::new(&mut f);
-            w.write_u8(0x01);
-            w.write_varuint(0x000);
-            w.write_u8(15);
-        }
+        let f = mode_frame(Mode::Brake);
         s.on_frame(&f, 3);
         for k in 1..=4 {
             s.step(k * 1_000_000, 0.001, truth, 0.0);

@@ -50,6 +50,14 @@ pub enum Link {
     Pi3hat,
 }
 
+/// The map's buses must be the pi3hat's CAN-FD ones for moteus, JC1–JC4.
+pub(crate) fn check_pi3hat_buses(buses: &[u8]) -> Result<(), String> {
+    match buses.iter().find(|&&b| !(1..=4).contains(&b)) {
+        Some(b) => Err(format!("--pi3hat: the servo map puts servos on bus {b}; the pi3hat's CAN-FD buses for moteus are JC1–JC4 (1–4)")),
+        None => Ok(()),
+    }
+}
+
 /// The pi3hat over spidev, set up for the map's buses and its IMU (mounted as `[imu]` says).
 pub(crate) fn open_pi3hat(buses: &[u8], imu: &quad_config::Imu) -> Result<Pi3hatTransport<Spidev>, String> {
     let spi = Spidev::open(buses, true).map_err(|e| e.to_string())?;
@@ -251,9 +259,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         Link::SocketCan(ifaces) => pair(&buses, ifaces.clone(), "--socketcan")?,
         Link::Fdcanusb(paths) => pair(&buses, paths.iter().map(|p| p.display().to_string()).collect(), "--fdcanusb")?,
         Link::Pi3hat => {
-            if let Some(b) = buses.iter().find(|&&b| !(1..=4).contains(&b)) {
-                return Err(format!("--pi3hat: the servo map puts servos on bus {b}; the pi3hat's CAN-FD buses for moteus are JC1–JC4 (1–4)"));
-            }
+            check_pi3hat_buses(&buses)?;
             buses.iter().map(|&b| (b, quad_can::pi3hat::bus_port(b).map_or("?", |(p, _)| p.spidev_path()).to_string())).collect()
         }
     };
@@ -675,7 +681,7 @@ impl Drop for QuitOnDrop {
 type LoopOutcome = (LoopStats, Vec<String>, (u64, u64));
 
 /// One device per bus of the servo map, in bus order.
-fn pair(buses: &[u8], devices: Vec<String>, flag: &str) -> Result<Vec<(u8, String)>, String> {
+pub(crate) fn pair(buses: &[u8], devices: Vec<String>, flag: &str) -> Result<Vec<(u8, String)>, String> {
     if devices.len() != buses.len() || devices.iter().any(|d| d.is_empty()) {
         return Err(format!("{flag}: the servo map has buses {buses:?}; give one device per bus, in that order, comma-separated (got {})", devices.len()));
     }

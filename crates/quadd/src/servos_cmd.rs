@@ -32,12 +32,7 @@ impl LinkArgs {
     /// Opens the chosen transport for the map's buses.
     pub fn open(&self, cfg: &RobotConfig) -> Result<Box<dyn Transport>, String> {
         let buses = cfg.servo_map().buses();
-        let pair = |devices: Vec<String>, flag: &str| -> Result<Vec<(u8, String)>, String> {
-            if devices.len() != buses.len() || devices.iter().any(|d| d.is_empty()) {
-                return Err(format!("{flag}: the servo map has buses {buses:?}; give one device per bus, in that order"));
-            }
-            Ok(buses.iter().copied().zip(devices).collect())
-        };
+        let pair = |devices: Vec<String>, flag: &str| crate::rt_run::pair(&buses, devices, flag);
         match (&self.socketcan, &self.fdcanusb, self.pi3hat) {
             (Some(i), _, _) => {
                 let p = pair(i.clone(), "--socketcan")?;
@@ -50,9 +45,7 @@ impl LinkArgs {
                 Ok(Box::new(FdcanusbTransport::open(&refs, false).map_err(|e| e.to_string())?))
             }
             (_, _, true) => {
-                if let Some(b) = buses.iter().find(|&&b| !(1..=4).contains(&b)) {
-                    return Err(format!("--pi3hat: the servo map puts servos on bus {b}; the pi3hat's CAN-FD buses for moteus are JC1–JC4 (1–4)"));
-                }
+                crate::rt_run::check_pi3hat_buses(&buses)?;
                 Ok(Box::new(crate::rt_run::open_pi3hat(&buses, &cfg.imu)?))
             }
             _ => Err("name the servos' transport: --socketcan, --fdcanusb or --pi3hat".into()),
