@@ -21,9 +21,12 @@ fn model() -> RobotModel {
     RobotModel::from_urdf_file(&p, "chassis", QUAD_V2_JOINTS).unwrap()
 }
 
-fn setup(m: &RobotModel) -> (WorldSetup, Vec<ServoCommand>) {
+/// Standing as the controller stands: 0.25 m high on the feet where the resting
+/// pose puts them (the configuration's `poses.home`, 3 cm outside the hips).
+fn setup(m: &RobotModel, home: &[[f64; 3]; 4]) -> (WorldSetup, Vec<ServoCommand>) {
     let q: [[f64; 3]; 4] = std::array::from_fn(|l| {
-        let q = m.legs[l].ik(&nalgebra::Vector3::new(0.0, 0.0, -0.25)).unwrap();
+        let rest = m.legs[l].fk(&nalgebra::Vector3::from(home[l]));
+        let q = m.legs[l].ik(&nalgebra::Vector3::new(rest.x, rest.y, -0.25)).unwrap();
         [q.x, q.y, q.z]
     });
     let cmds = q.iter().flatten().map(|&qj| ServoCommand::Position(PositionTarget { position_rad: Some(qj), velocity_rad_s: Some(0.0), ..Default::default() })).collect();
@@ -32,15 +35,11 @@ fn setup(m: &RobotModel) -> (WorldSetup, Vec<ServoCommand>) {
 
 fn bench(c: &mut Criterion) {
     let m = model();
-    let (ws, cmds) = setup(&m);
+    let cfg = quad_config::RobotConfig::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/quad_v2.toml")).unwrap();
+    let home = cfg.poses.home.map(|leg| leg.map(|turns| turns * std::f64::consts::TAU));
+    let (ws, cmds) = setup(&m, &home);
     let limits = CommandLimits { max_torque_nm: 32.3, max_velocity_rad_s: 60.0, max_watchdog_timeout_s: 0.1 };
-    let (sim, net) = Sim::new(
-        &m,
-        &ws,
-        mounts(&quad_config::RobotConfig::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/quad_v2.toml")).unwrap().servo_map()),
-        ActuatorParams::default(),
-        SimConfig::default(),
-    );
+    let (sim, net) = Sim::new(&m, &ws, mounts(&cfg.servo_map()), ActuatorParams::default(), SimConfig::default());
     let mut ls = Lockstep::new(sim, net, limits, 2_500_000).unwrap();
     for _ in 0..400 {
         ls.cycle(&cmds).unwrap();

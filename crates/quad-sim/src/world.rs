@@ -148,6 +148,14 @@ pub struct RobotWorld {
     actuator_work_j: f64,
     push: Option<(Vec3, u64)>,
     stuck: [[Option<f32>; JOINTS]; LEGS],
+    /// Each joint's hard stops, rad (None: unlimited).
+    limits: [[Option<[f32; 2]>; JOINTS]; LEGS],
+    /// Each joint's link in the multibody.
+    link_ids: [[usize; JOINTS]; LEGS],
+    /// Keep every hard stop armed (rapier's own way; for the test that the
+    /// arming changes nothing).
+    #[cfg(test)]
+    all_limits_armed: bool,
 }
 
 impl RobotWorld {
@@ -194,6 +202,7 @@ impl RobotWorld {
         let mut axes = [[Vec3::X; JOINTS]; LEGS];
         let mut feet = [ground[0]; LEGS];
         let mut foot_offsets = [Vec3::ZERO; LEGS];
+        let mut limits = [[None; JOINTS]; LEGS];
         for (l, leg) in model.legs.iter().enumerate() {
             let mut parent = chassis;
             // world pose of the parent link at q = 0 (only for the initial body placement)
@@ -209,6 +218,7 @@ impl RobotWorld {
                 let mut rj = RevoluteJointBuilder::new(axis).local_anchor1(v3(&joint.origin.trans)).local_anchor2(Vec3::ZERO).contacts_enabled(false);
                 if lim.lower.is_finite() && lim.upper.is_finite() {
                     rj = rj.limits([lim.lower as f32, lim.upper as f32]);
+                    limits[l][j] = Some([lim.lower as f32, lim.upper as f32]);
                 }
                 let mut rj = rj.build();
                 rj.data.set_local_frame1(Pose::from_parts(v3(&joint.origin.trans), quat(&joint.origin.rot) * ra));
@@ -227,6 +237,7 @@ impl RobotWorld {
             );
             foot_offsets[l] = off;
         }
+        let link_ids = std::array::from_fn(|l| std::array::from_fn(|j| multibody_joints.get(joints[l][j]).expect("joint").1));
         let mut w = RobotWorld {
             params,
             pipeline: PhysicsPipeline::new(),
@@ -252,6 +263,10 @@ impl RobotWorld {
             actuator_work_j: 0.0,
             push: None,
             stuck: [[None; JOINTS]; LEGS],
+            limits,
+            link_ids,
+            #[cfg(test)]
+            all_limits_armed: false,
         };
         w.set_joint_angles(&setup.initial_q, setup.armature_kgm2);
         // settle the contacts to the starting pose without moving
@@ -362,8 +377,33 @@ impl RobotWorld {
             }
             None => {}
         }
+        self.arm_passed_stops();
         self.raw_step();
         self.steps += 1;
+    }
+
+    /// Arms rapier's hard stop only on the joints now past one. Its limit
+    /// constraint pushes only once a stop is passed (no speculative margin):
+    /// inside the range it is built with impulse bounds [0, 0] and can do
+    /// nothing, yet each costs a solve with the 18-DoF mass matrix and a row
+    /// in every solver iteration. Leaving those out changes no result (pinned
+    /// bit for bit below).
+    fn arm_passed_stops(&mut self) {
+        let (mb, _) = self.multibody_joints.get_mut(self.joints[0][0]).expect("the robot's multibody");
+        for (ids, lims) in self.link_ids.iter().zip(&self.limits) {
+            for (&id, lim) in ids.iter().zip(lims) {
+                let Some([lo, hi]) = *lim else { continue };
+                let link = mb.link_mut(id).expect("link");
+                let q = link.joint.coords()[3];
+                #[allow(unused_mut)]
+                let mut passed = !(lo <= q && q <= hi);
+                #[cfg(test)]
+                {
+                    passed |= self.all_limits_armed;
+                }
+                link.joint.data.limit_axes.set(JointAxesMask::ANG_X, passed);
+            }
+        }
     }
 
     pub fn time_s(&self) -> f64 {
@@ -492,6 +532,35 @@ pub fn ground_boxes(terrain: &[Option<Patch>]) -> Vec<([f64; 3], [f64; 3])> {
 #[cfg(test)]
 mod terrain_tests {
     use super::*;
+
+    /// Arming a hard stop only once it is passed gives rapier's result bit
+    /// for bit: a dropped robot whose joints are driven hard into their stops
+    /// and out again, against the same robot with every stop always armed.
+    #[test]
+    fn arming_only_passed_stops_changes_nothing() {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/quad_v2.urdf");
+        let m = RobotModel::from_urdf_file(&p, "chassis", quad_kin::QUAD_V2_JOINTS).unwrap();
+        let setup = WorldSetup { chassis_height: 0.35, ..Default::default() };
+        let mut gated = RobotWorld::new(&m, &setup);
+        let mut armed = RobotWorld::new(&m, &setup);
+        armed.all_limits_armed = true;
+        let mut past_a_stop = 0;
+        for i in 0..1500 {
+            // each joint pushed one way, then the other, then let go
+            let s = match i / 500 {
+                0 => 6.0,
+                1 => -6.0,
+                _ => 0.0,
+            };
+            let tau: [[f64; JOINTS]; LEGS] = std::array::from_fn(|l| std::array::from_fn(|j| if (l + j) % 2 == 0 { s } else { -s }));
+            gated.step(&tau);
+            armed.step(&tau);
+            assert_eq!(gated.state(), armed.state(), "step {i}");
+            let (q, _) = gated.joints();
+            past_a_stop += gated.limits.iter().flatten().zip(q.iter().flatten()).filter(|(lim, q)| lim.is_some_and(|[lo, hi]| (**q as f32) < lo || (**q as f32) > hi)).count();
+        }
+        assert!(past_a_stop > 100, "the test must drive joints past their stops: {past_a_stop} joint-steps past one");
+    }
 
     /// The slabs cover the square but the holes, exactly once.
     #[test]
