@@ -139,15 +139,17 @@ def main():
         rr = 0.02
         out.append(inertial(M_UPPER, (-L2 / 2, 0, 0), M_UPPER * rr * rr / 2,
                             M_UPPER * L2 * L2 / 12, M_UPPER * L2 * L2 / 12))
-        out.append(f'    <visual><origin xyz="{fmt(-L2/2)} 0 0" rpy="0 1.5707963 0"/>'
-                   f'<geometry><cylinder radius="{rr}" length="{L2}"/></geometry></visual>\n')
+        for tag in ("visual", "collision"):
+            out.append(f'    <{tag}><origin xyz="{fmt(-L2/2)} 0 0" rpy="0 1.5707963 0"/>'
+                       f'<geometry><cylinder radius="{rr}" length="{L2}"/></geometry></{tag}>\n')
         out.append("  </link>\n")
         out.append(f'  <link name="{p}_lower">\n')
         rl = 0.012
         out.append(inertial(M_LOWER, (L3 / 2, 0, 0), M_LOWER * rl * rl / 2,
                             M_LOWER * L3 * L3 / 12, M_LOWER * L3 * L3 / 12))
-        out.append(f'    <visual><origin xyz="{fmt(L3/2)} 0 0" rpy="0 1.5707963 0"/>'
-                   f'<geometry><cylinder radius="{rl}" length="{L3}"/></geometry></visual>\n')
+        for tag in ("visual", "collision"):
+            out.append(f'    <{tag}><origin xyz="{fmt(L3/2)} 0 0" rpy="0 1.5707963 0"/>'
+                       f'<geometry><cylinder radius="{rl}" length="{L3}"/></geometry></{tag}>\n')
         out.append("  </link>\n")
         out.append(f'  <link name="{p}_foot">\n')
         i_f = 0.4 * M_FOOT * RF * RF

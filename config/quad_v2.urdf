@@ -24,6 +24,7 @@
       <inertia ixx="7e-05" ixy="0" ixz="0" iyy="0.00116666667" iyz="0" izz="0.00116666667"/>
     </inertial>
     <visual><origin xyz="-0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></visual>
+    <collision><origin xyz="-0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></collision>
   </link>
   <link name="leg1_lower">
     <inertial>
@@ -32,6 +33,7 @@
       <inertia ixx="1.224e-05" ixy="0" ixz="0" iyy="0.000566666667" iyz="0" izz="0.000566666667"/>
     </inertial>
     <visual><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></visual>
+    <collision><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></collision>
   </link>
   <link name="leg1_foot">
     <inertial>
@@ -83,6 +85,7 @@
       <inertia ixx="7e-05" ixy="0" ixz="0" iyy="0.00116666667" iyz="0" izz="0.00116666667"/>
     </inertial>
     <visual><origin xyz="-0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></visual>
+    <collision><origin xyz="-0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></collision>
   </link>
   <link name="leg2_lower">
     <inertial>
@@ -91,6 +94,7 @@
       <inertia ixx="1.224e-05" ixy="0" ixz="0" iyy="0.000566666667" iyz="0" izz="0.000566666667"/>
     </inertial>
     <visual><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></visual>
+    <collision><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></collision>
   </link>
   <link name="leg2_foot">
     <inertial>
@@ -142,6 +146,7 @@
       <inertia ixx="7e-05" ixy="0" ixz="0" iyy="0.00116666667" iyz="0" izz="0.00116666667"/>
     </inertial>
     <visual><origin xyz="-0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></visual>
+    <collision><origin xyz="-0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></collision>
   </link>
   <link name="leg3_lower">
     <inertial>
@@ -150,6 +155,7 @@
       <inertia ixx="1.224e-05" ixy="0" ixz="0" iyy="0.000566666667" iyz="0" izz="0.000566666667"/>
     </inertial>
     <visual><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></visual>
+    <collision><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></collision>
   </link>
   <link name="leg3_foot">
     <inertial>
@@ -201,6 +207,7 @@
       <inertia ixx="7e-05" ixy="0" ixz="0" iyy="0.00116666667" iyz="0" izz="0.00116666667"/>
     </inertial>
     <visual><origin xyz="-0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></visual>
+    <collision><origin xyz="-0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.02" length="0.2"/></geometry></collision>
   </link>
   <link name="leg4_lower">
     <inertial>
@@ -209,6 +216,7 @@
       <inertia ixx="1.224e-05" ixy="0" ixz="0" iyy="0.000566666667" iyz="0" izz="0.000566666667"/>
     </inertial>
     <visual><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></visual>
+    <collision><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></collision>
   </link>
   <link name="leg4_foot">
     <inertial>

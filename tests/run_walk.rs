@@ -158,7 +158,10 @@ fn trot_and_crawl_on_friction_half_with_a_2_kg_payload_and_on_a_5_degree_slope()
 #[test]
 fn standing_a_push_is_stepped_off_up_to_100_n() {
     let push = |name: &str, newtons: f64| run(name, &format!("duration = 10.0\n{STAND}[[at]]\nt = 6.0\npush = {{ force = [0.0, {newtons}, 0.0], seconds = 0.2 }}\n"));
-    for (name, newtons) in [("push50", 50.0), ("push100", 100.0), ("push-100", -100.0)] {
+    // (between about 55 and 70 N whether K crosses the threshold depends on the
+    // IMU's noise and the last bits of the physics: 55 N stepped, 60 and 65 N did
+    // not; from 75 N every push tried stepped; see config/quad_v2.toml)
+    for (name, newtons) in [("push80", 80.0), ("push100", 100.0), ("push-100", -100.0)] {
         let v = push(name, newtons);
         let (before, s) = (seg(&v, 0.5), seg(&v, 6.0));
         assert_eq!(before["steps"], 0, "{name}: stepped before the push: {before}");
@@ -220,8 +223,11 @@ fn a_step_onto_a_3_cm_block_and_into_a_3_cm_hole_are_sensed_and_walked_over() {
     for (name, world, counter, at_least) in [
         // across the whole path, 0.6 m long: every foot steps up onto it at least once (measured: 20)
         ("block", "blocks = [{ center = [1.2, 0.0], size = [0.6, 1.0], height = 0.03 }]", "touchdowns_early", 4),
-        // 0.25 m long and 0.12 m wide under the left feet (y = 0.21 m), 1 m ahead: both step into it (measured: 3)
-        ("hole", "holes = [{ center = [1.0, 0.21], size = [0.25, 0.12], depth = 0.03 }]", "touchdowns_late", 2),
+        // 0.35 m long and 0.14 m wide under the left feet (y = 0.21 m), 1 m ahead: both step
+        // into it (measured: 3). Long and wide enough that a foot lands clear of its edges:
+        // in a 0.25 x 0.12 m hole a hind shin came down on the rear edge (the links collide)
+        // and held its foot above the floor.
+        ("hole", "holes = [{ center = [1.0, 0.21], size = [0.35, 0.14], depth = 0.03 }]", "touchdowns_late", 2),
     ] {
         let v = run(name, &body(world));
         let s = seg(&v, 5.0);

@@ -75,13 +75,17 @@ fn a_jog_on_the_stand_moves_the_joint_and_back_and_stops_it() {
     let flipped = config_with("direction = [1, -1, 1]", "direction = [1, -1, -1]", "knee");
     let (ok, out, err) = quadd(&["servos", "--config", &flipped, "jog", "--yes", "--servo", "13", "--fdcanusb", &ptys]);
     assert!(!ok && err.contains("outside the URDF's range") && err.contains("Nothing was moved"), "{out}\n{err}");
-    // a shoulder whose direction is wrong reads in range, but holds the jogged pose with
-    // far less torque than the model says the mirrored pose it reads needs: fails, --yes or not
+    // a shoulder whose direction is wrong reads in range, and fails, --yes or not: the limp
+    // leg hangs against the body (the links collide), and the jog, turning the shoulder the
+    // other way than the tool believes, pushes it into the body and stops at the torque cap
+    // short of its goal (a leg hanging free would instead hold the jogged pose with far less
+    // torque than the mirrored pose it reads needs: the gravity check's `disagrees`)
     let flipped = config_with("direction = [1, -1, 1]", "direction = [-1, -1, 1]", "shoulder-stand");
     let (ok, out, err) = quadd(&["servos", "--config", &flipped, "jog", "--yes", "--servo", "11", "--json", "--fdcanusb", &ptys]);
     assert!(!ok, "{out}\n{err}");
     let v: Value = serde_json::from_str(&out).unwrap();
-    assert!(v["direction_check"] == "disagrees" && v["stopped"] == true, "{v}");
+    let blocked = v["phases"][0]["reached"] == false && v["motion_confirmed"] == false;
+    assert!((v["direction_check"] == "disagrees" || blocked) && v["stopped"] == true, "{v}");
     server.kill().unwrap();
     let _ = server.wait();
 }

@@ -90,6 +90,8 @@ pub enum ChainError {
     NoJoints { root: String, tip: String },
     #[error("link `{link}` is its own ancestor: the URDF's joints form a cycle, not a tree")]
     Cycle { link: String },
+    #[error("link `{link}`: {problem}")]
+    BadGeometry { link: String, problem: String },
 }
 
 /// A serial chain root → tip.
@@ -102,6 +104,31 @@ pub struct SerialChain {
     pub inertias: Vec<SpatialInertia>,
     /// Last moving link's frame → tip link's frame.
     pub tip_offset: Se3,
+    /// `cylinders[i]`: link i's own collision cylinders (the URDF's `<collision>`
+    /// cylinders of the child of joint i), in link i's frame.
+    pub cylinders: Vec<Vec<CollisionCylinder>>,
+}
+
+/// A URDF collision cylinder: its axis is `pose`'s z axis, centred at `pose`'s origin.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CollisionCylinder {
+    pub radius_m: f64,
+    pub length_m: f64,
+    pub pose: Se3,
+}
+
+/// A link's collision cylinders, checked to be real (finite, positive) solids.
+fn link_cylinders(link: &urdf_rs::Link) -> Result<Vec<CollisionCylinder>, ChainError> {
+    let mut out = Vec::new();
+    for c in &link.collision {
+        if let urdf_rs::Geometry::Cylinder { radius, length } = c.geometry {
+            if !(radius.is_finite() && radius > 0.0 && length.is_finite() && length > 0.0) {
+                return Err(ChainError::BadGeometry { link: link.name.clone(), problem: format!("collision cylinder of radius {radius} m and length {length} m") });
+            }
+            out.push(CollisionCylinder { radius_m: radius, length_m: length, pose: Se3::from_xyz_rpy(c.origin.xyz.0, c.origin.rpy.0) });
+        }
+    }
+    Ok(out)
 }
 
 /// A link's inertia, checked to be a physical body (mass ≥ 0, inertia positive
@@ -170,6 +197,7 @@ impl SerialChain {
 
         let mut joints: Vec<ChainJoint> = Vec::new();
         let mut inertias: Vec<SpatialInertia> = Vec::new();
+        let mut cylinders: Vec<Vec<CollisionCylinder>> = Vec::new();
         // fixed transforms since the last moving link's frame (or the root)
         let mut pending = Se3::IDENTITY;
         for (k, j) in path.iter().enumerate() {
@@ -206,6 +234,7 @@ impl SerialChain {
                     });
                     pending = Se3::IDENTITY;
                     inertias.push(body_of(robot, &j.child.link, next_on_path, 0)?);
+                    cylinders.push(link_cylinders(link(&j.child.link)?)?);
                 }
                 ref other => return Err(ChainError::UnsupportedJoint { joint: j.name.clone(), kind: format!("{other:?}").to_lowercase() }),
             }
@@ -213,7 +242,7 @@ impl SerialChain {
         if joints.is_empty() {
             return Err(ChainError::NoJoints { root: root.into(), tip: tip.into() });
         }
-        Ok(SerialChain { root: root.into(), tip: tip.into(), joints, inertias, tip_offset: pending })
+        Ok(SerialChain { root: root.into(), tip: tip.into(), joints, inertias, tip_offset: pending, cylinders })
     }
 
     pub fn dof(&self) -> usize {

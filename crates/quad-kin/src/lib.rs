@@ -18,7 +18,7 @@ pub mod leg;
 pub mod robot;
 pub mod spatial;
 
-pub use chain::{ChainError, JointKind, JointLimit, SerialChain};
+pub use chain::{ChainError, CollisionCylinder, JointKind, JointLimit, SerialChain};
 pub use chassis::{ChassisState, FootTarget, FootWorld, feet_targets};
 pub use leg::{JOINT_NAMES, JointMotion, KinError, LegModel, Reach};
 pub use robot::{ModelError, RobotModel};

@@ -17,6 +17,10 @@ use rapier3d::prelude::*;
 /// Legs × joints (the configuration's, defined once).
 pub use quad_config::{JOINTS_PER_LEG as JOINTS, LEGS};
 
+/// Friction of the chassis and the legs' links (not rubber like the feet);
+/// the lower of it and the ground's applies.
+const LINK_FRICTION: f32 = 0.5;
+
 /// The most blocks and holes a world has.
 pub const MAX_PATCHES: usize = 8;
 
@@ -100,6 +104,11 @@ pub struct RobotState {
     pub actuator_work_j: f64,
     /// The robot's whole mass, a payload included, kg.
     pub mass_kg: f64,
+    /// The chassis carries a contact (the ground, a leg folded into it).
+    pub chassis_contact: bool,
+    /// A leg's links, its foot apart, carry a contact (a knee or shin on the
+    /// ground, a leg against the body or another leg).
+    pub link_contact: [bool; LEGS],
 }
 
 fn v3(v: &Vector3<f64>) -> Vec3 {
@@ -140,6 +149,10 @@ pub struct RobotWorld {
     /// Each joint's axis in its child body's frame.
     axes: [[Vec3; JOINTS]; LEGS],
     feet: [ColliderHandle; LEGS],
+    /// Each leg's link colliders (its feet apart).
+    link_colliders: [Vec<ColliderHandle>; LEGS],
+    /// The chassis' collision box.
+    chassis_collider: Option<ColliderHandle>,
     foot_offsets: [Vec3; LEGS],
     /// The ground's colliders: its slabs around the holes, the holes' floors, the blocks.
     ground: Vec<ColliderHandle>,
@@ -193,9 +206,13 @@ impl RobotWorld {
         let chassis_builder = if setup.on_stand { RigidBodyBuilder::fixed() } else { RigidBodyBuilder::dynamic() };
         let chassis = bodies.insert(chassis_builder.translation(Vec3::new(0.0, 0.0, setup.chassis_height as f32)).additional_mass_properties(base_mass).can_sleep(false));
         // the chassis' collision box, as the URDF gives it (the body can hit the ground)
-        if let Some((size, at)) = &model.chassis_box {
-            colliders.insert_with_parent(ColliderBuilder::cuboid(size[0] as f32 / 2.0, size[1] as f32 / 2.0, size[2] as f32 / 2.0).position(pose(at)).density(0.0).friction(0.5), chassis, &mut bodies);
-        }
+        let chassis_collider = model.chassis_box.as_ref().map(|(size, at)| {
+            colliders.insert_with_parent(
+                ColliderBuilder::cuboid(size[0] as f32 / 2.0, size[1] as f32 / 2.0, size[2] as f32 / 2.0).position(pose(at)).density(0.0).friction(LINK_FRICTION),
+                chassis,
+                &mut bodies,
+            )
+        });
 
         let mut links = [[chassis; JOINTS]; LEGS];
         let mut joints = [[MultibodyJointHandle::invalid(); JOINTS]; LEGS];
@@ -203,6 +220,7 @@ impl RobotWorld {
         let mut feet = [ground[0]; LEGS];
         let mut foot_offsets = [Vec3::ZERO; LEGS];
         let mut limits = [[None; JOINTS]; LEGS];
+        let mut link_colliders: [Vec<ColliderHandle>; LEGS] = Default::default();
         for (l, leg) in model.legs.iter().enumerate() {
             let mut parent = chassis;
             // world pose of the parent link at q = 0 (only for the initial body placement)
@@ -224,6 +242,19 @@ impl RobotWorld {
                 rj.data.set_local_frame1(Pose::from_parts(v3(&joint.origin.trans), quat(&joint.origin.rot) * ra));
                 rj.data.set_local_frame2(Pose::from_parts(Vec3::ZERO, ra));
                 joints[l][j] = multibody_joints.insert(parent, body, rj, true).expect("a tree");
+                // the link's collision cylinders as capsules of the same length and radius
+                // (rounded ends: cheaper contacts, and a shin's end meets the ground as a rod
+                // would); massless, the URDF's inertials carry the mass
+                for c in &leg.chain.cylinders[j] {
+                    let half = (0.5 * c.length_m - c.radius_m).max(0.0);
+                    let b = ColliderBuilder::capsule_z(half as f32, c.radius_m as f32)
+                        .position(pose(&c.pose))
+                        .density(0.0)
+                        .friction(LINK_FRICTION)
+                        .friction_combine_rule(CoefficientCombineRule::Min)
+                        .restitution(0.0);
+                    link_colliders[l].push(colliders.insert_with_parent(b, body, &mut bodies));
+                }
                 links[l][j] = body;
                 axes[l][j] = axis;
                 parent = body;
@@ -256,6 +287,8 @@ impl RobotWorld {
             joints,
             axes,
             feet,
+            link_colliders,
+            chassis_collider,
             foot_offsets,
             ground,
             base_mass,
@@ -465,7 +498,10 @@ impl RobotWorld {
             }
             feet[l] = FootContact { in_contact: sum > 0.0, force: nv(f / dt) };
         }
+        let loaded = |h: ColliderHandle| self.narrow_phase.contact_pairs_with(h).any(|p| p.solver_manifolds().iter().any(|m| m.points.iter().any(|p| p.data.impulse > 0.0)));
         RobotState {
+            chassis_contact: self.chassis_collider.is_some_and(loaded),
+            link_contact: std::array::from_fn(|l| self.link_colliders[l].iter().any(|&h| loaded(h))),
             time_s: self.time_s(),
             chassis_position: nv(c.translation()),
             chassis_attitude: attitude,

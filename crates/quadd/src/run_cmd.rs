@@ -100,6 +100,10 @@ pub(crate) struct Segment {
     max_tilt: f64,
     min_height: f64,
     min_knee: f64,
+    /// Cycles observed, and those in which a leg's link (its foot apart) or the chassis carried a contact (truth).
+    cycles: u64,
+    link_contact_cycles: u64,
+    chassis_contact_cycles: u64,
     max_joint_rate: f64,
     est_height_err: Option<f64>,
     est_vel_err: Option<f64>,
@@ -139,6 +143,9 @@ impl Segment {
             max_tilt: tilt(s, ground),
             min_height: p[2],
             min_knee: f64::INFINITY,
+            cycles: 0,
+            link_contact_cycles: 0,
+            chassis_contact_cycles: 0,
             max_joint_rate: 0.0,
             est_height_err: None,
             est_vel_err: None,
@@ -172,6 +179,9 @@ impl Segment {
         self.max_tilt = self.max_tilt.max(tilt(s, ground));
         self.min_height = self.min_height.min(p[2]);
         self.min_knee = self.min_knee.min(knee_height(model, s, ground));
+        self.cycles += 1;
+        self.link_contact_cycles += s.link_contact.iter().any(|&c| c) as u64;
+        self.chassis_contact_cycles += s.chassis_contact as u64;
         self.max_joint_rate = self.max_joint_rate.max(s.qd.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs())));
         self.state_end = rec.state;
         self.target_height = rec.target_height_m;
@@ -214,6 +224,8 @@ impl Segment {
             "max_tilt_rad": self.max_tilt,
             "min_height_m": self.min_height,
             "min_knee_height_m": num(self.min_knee),
+            "link_contact_fraction": num(self.link_contact_cycles as f64 / self.cycles as f64),
+            "chassis_contact_fraction": num(self.chassis_contact_cycles as f64 / self.cycles as f64),
             "max_joint_rate_rad_s": self.max_joint_rate,
             "touchdowns_early": self.touchdowns_end[0] - self.touchdowns_start[0],
             "touchdowns_late": self.touchdowns_end[1] - self.touchdowns_start[1],
