@@ -87,6 +87,8 @@ fn a_trot_at_half_a_metre_per_second_for_a_minute() {
     assert!(f(&s["min_height_m"]) > 0.22 && f(&s["max_tilt_rad"]) < 0.15, "{s}");
     // flat ground: every footfall sensed where it was planned (none early, none late)
     assert_eq!((&s["touchdowns_early"], &s["touchdowns_late"]), (&Value::from(0), &Value::from(0)), "{s}");
+    // the legs swing clear: no knee, shin or thigh touches the ground, the body or another leg
+    assert_eq!((f(&s["link_contact_fraction"]), f(&s["chassis_contact_fraction"])), (0.0, 0.0), "{s}");
     // the actuators' work over weight × distance (measured 0.29)
     assert!((0.1..=0.6).contains(&f(&s["cost_of_transport"])), "{s}");
     stands_at_the_end(&v);
@@ -158,18 +160,15 @@ fn trot_and_crawl_on_friction_half_with_a_2_kg_payload_and_on_a_5_degree_slope()
 #[test]
 fn standing_a_push_is_stepped_off_up_to_100_n() {
     let push = |name: &str, newtons: f64| run(name, &format!("duration = 10.0\n{STAND}[[at]]\nt = 6.0\npush = {{ force = [0.0, {newtons}, 0.0], seconds = 0.2 }}\n"));
-    // (between about 55 and 70 N whether K crosses the threshold depends on the
-    // IMU's noise and the last bits of the physics: 55 N stepped, 60 and 65 N did
-    // not; from 75 N every push tried stepped; see config/quad_v2.toml)
-    for (name, newtons) in [("push80", 80.0), ("push100", 100.0), ("push-100", -100.0)] {
+    for (name, newtons) in [("push50", 50.0), ("push100", 100.0), ("push-100", -100.0)] {
         let v = push(name, newtons);
         let (before, s) = (seg(&v, 0.5), seg(&v, 6.0));
         assert_eq!(before["steps"], 0, "{name}: stepped before the push: {before}");
         assert_eq!(s["state_end"], "standing", "{name}: {s}");
         // the stepping response, in the summary (measured: 2, 3, 3 steps), and the
-        // margin it restored: K fell below the stepping threshold (0.06 m) and ends above it
+        // margin it restored: K fell below the stepping threshold (0.1 m) and ends above it
         assert!(s["steps"].as_u64().unwrap() >= 1, "{name}: no step: {s}");
-        assert!(f(&s["min_margin_k_m"]) < 0.06 && f(&s["end_margin_k_m"]) > 0.06, "{name}: {s}");
+        assert!(f(&s["min_margin_k_m"]) < 0.1 && f(&s["end_margin_k_m"]) > 0.1, "{name}: {s}");
         assert!(f(&s["max_tilt_rad"]) < 0.2 && f(&s["min_height_m"]) > 0.2, "{name}: {s}");
     }
     // a gentle push is stood off without a step

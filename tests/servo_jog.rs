@@ -78,14 +78,14 @@ fn a_jog_on_the_stand_moves_the_joint_and_back_and_stops_it() {
     // a shoulder whose direction is wrong reads in range, and fails, --yes or not: the limp
     // leg hangs against the body (the links collide), and the jog, turning the shoulder the
     // other way than the tool believes, pushes it into the body and stops at the torque cap
-    // short of its goal (a leg hanging free would instead hold the jogged pose with far less
-    // torque than the mirrored pose it reads needs: the gravity check's `disagrees`)
+    // short of its goal, with no hold to judge (a leg hanging free would instead hold the
+    // jogged pose with far less torque than the mirrored pose it reads needs: the gravity
+    // check's `disagrees`, pinned in jog.rs's own test)
     let flipped = config_with("direction = [1, -1, 1]", "direction = [-1, -1, 1]", "shoulder-stand");
     let (ok, out, err) = quadd(&["servos", "--config", &flipped, "jog", "--yes", "--servo", "11", "--json", "--fdcanusb", &ptys]);
     assert!(!ok, "{out}\n{err}");
     let v: Value = serde_json::from_str(&out).unwrap();
-    let blocked = v["phases"][0]["reached"] == false && v["motion_confirmed"] == false;
-    assert!((v["direction_check"] == "disagrees" || blocked) && v["stopped"] == true, "{v}");
+    assert!(v["phases"][0]["reached"] == false && v["direction_check"] == "unknown" && v["motion_confirmed"] == false && v["stopped"] == true, "{v}");
     server.kill().unwrap();
     let _ = server.wait();
 }

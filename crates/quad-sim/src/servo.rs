@@ -19,6 +19,10 @@ pub mod codes {
     pub const LIMIT_MAX_TORQUE: i8 = 102;
     /// Limiting to `servo.max_velocity`.
     pub const LIMIT_MAX_VELOCITY: i8 = 96;
+    /// Limiting by the supply voltage against the back-EMF (moteus docs: "98 BEMF").
+    pub const LIMIT_MAX_VOLTAGE: i8 = 98;
+    /// Limiting to `servo.max_current_A`.
+    pub const LIMIT_MAX_CURRENT: i8 = 99;
     /// Bus voltage too low.
     pub const UNDER_VOLTAGE: i8 = 40;
     /// Motor driver fault (how a brown-out usually shows).
@@ -756,12 +760,26 @@ impl SimServo {
             }
             _ => 0.0,
         };
-        // the motor's torque–speed envelope: back-EMF leaves no voltage to drive current
-        // at the no-load speed, so torque that speeds the output up falls linearly to
-        // zero there (braking torque is not limited); see `no_load_speed_rev_s`
+        // The current loop's own limits, after the mode's (bldc_servo_control.h
+        // ISR_DoCurrent), each writing its code over the earlier ones when it binds:
+        // servo.max_current_A (limit_either_current), code 99 — brake shorts the
+        // windings and is not current-controlled ...
+        let torque = if t.mode != Mode::Brake && torque.abs() > or_default(max_current_a, 100.0).max(0.0) * p.torque_per_amp {
+            fault_code = codes::LIMIT_MAX_CURRENT;
+            torque.signum() * or_default(max_current_a, 100.0).max(0.0) * p.torque_per_amp
+        } else {
+            torque
+        };
+        // ... then the supply voltage (limit_to_max_voltage), code 98: the motor's
+        // torque–speed envelope, back-EMF leaving no voltage to drive current at the
+        // no-load speed, so torque that speeds the output up falls linearly to zero
+        // there (braking torque is not limited); see `no_load_speed_rev_s`
         let v_nl = p.no_load_speed_rev_s(supply);
         let torque = if torque * vel_rev_s > 0.0 {
             let cap = p.peak_torque_nm * (1.0 - vel_rev_s.abs() / v_nl).max(0.0);
+            if torque.abs() > cap {
+                fault_code = codes::LIMIT_MAX_VOLTAGE;
+            }
             torque.clamp(-cap, cap)
         } else {
             torque
@@ -1100,6 +1118,36 @@ mod tests {
         s.on_frame(&frame(ServoCommand::Position(PositionTarget { position_rad: Some(-std::f64::consts::TAU * 100.0), ..Default::default() })), 9_000_000);
         let (t3, _) = at(&mut s, 0.95, 9);
         assert!(t3 < -30.0, "{t3}");
+    }
+
+    /// The current loop's limits write their codes over the mode's (ISR_DoCurrent):
+    /// servo.max_current_A clamps with code 99, over 102 when the commanded maximum
+    /// is the larger; the supply against the back-EMF (the torque–speed envelope)
+    /// with code 98, the last word; a torque within all of them leaves code 0.
+    #[test]
+    fn the_current_loop_limits_report_codes_98_and_99() {
+        let far = PositionTarget { position_rad: Some(std::f64::consts::TAU * 100.0), ..Default::default() };
+        let at = |s: &mut SimServo, v: f64, k: u64| {
+            s.step(k * 1_000_000, 0.001, 0.0, v);
+            (s.torque_nm, s.registers.telemetry.fault)
+        };
+        // 5 A is 8.55 N·m at the output: it binds, code 99
+        let mut s = commanded(far, 0.0, 5, &[("servo.max_current_A", 5.0)]);
+        let (t, c) = at(&mut s, 0.0, 6);
+        assert!((t - 5.0 * 0.09 * 19.0).abs() < 1e-9 && c == codes::LIMIT_MAX_CURRENT, "{t} {c}");
+        // a commanded maximum of 4 N·m binds first and the current is then within 5 A: 102
+        let mut s = commanded(PositionTarget { max_torque_nm: Some(4.0), ..far }, 0.0, 5, &[("servo.max_current_A", 5.0)]);
+        let (t, c) = at(&mut s, 0.0, 6);
+        assert!((t - 4.0).abs() < 1e-9 && c == codes::LIMIT_MAX_TORQUE, "{t} {c}");
+        // near the no-load speed the supply binds: the envelope's torque, code 98
+        let mut s = commanded(far, 0.0, 5, &[]);
+        let v_nl = ActuatorParams::default().no_load_speed_rev_s(22.2);
+        let (t, c) = at(&mut s, 0.8 * v_nl, 6);
+        assert!((t - 0.2 * 32.3).abs() < 1e-6 && c == codes::LIMIT_MAX_VOLTAGE, "{t} {c}");
+        // holding where it is, nothing binds: 0 (codes reset every cycle)
+        let mut s = commanded(PositionTarget { position_rad: Some(0.0), ..Default::default() }, 0.0, 5, &[]);
+        let (_, c) = at(&mut s, 0.0, 6);
+        assert_eq!(c, 0);
     }
 
     /// Brake mode (15): the windings shorted, a torque against the motion only.

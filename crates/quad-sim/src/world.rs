@@ -1,6 +1,7 @@
 //! The physics: QUAD V2 in rapier3d, built from the URDF (through quad-kin's
 //! reading of it: link masses, centres of mass and inertias with fixed
-//! children merged, joint origins, axes and limits, the feet's spheres).
+//! children merged, joint origins, axes and limits, the feet's spheres, the
+//! links' collision cylinders as capsules).
 //!
 //! The robot is one multibody (chassis root, 12 revolute joints; the chassis
 //! frame is its centre of mass, which rapier's free root needs). Joint limits
@@ -420,8 +421,11 @@ impl RobotWorld {
     /// inside the range it is built with impulse bounds [0, 0] and can do
     /// nothing, yet each costs a solve with the 18-DoF mass matrix and a row
     /// in every solver iteration. Leaving those out changes no result (pinned
-    /// bit for bit below).
+    /// below: every state equal). With more than one substep rapier rebuilds
+    /// the rows from coordinates that move within the step, so then every
+    /// stop stays armed.
     fn arm_passed_stops(&mut self) {
+        let every = self.params.num_solver_iterations > 1;
         let (mb, _) = self.multibody_joints.get_mut(self.joints[0][0]).expect("the robot's multibody");
         for (ids, lims) in self.link_ids.iter().zip(&self.limits) {
             for (&id, lim) in ids.iter().zip(lims) {
@@ -429,7 +433,7 @@ impl RobotWorld {
                 let link = mb.link_mut(id).expect("link");
                 let q = link.joint.coords()[3];
                 #[allow(unused_mut)]
-                let mut passed = !(lo <= q && q <= hi);
+                let mut passed = every || !(lo <= q && q <= hi);
                 #[cfg(test)]
                 {
                     passed |= self.all_limits_armed;
@@ -576,7 +580,14 @@ mod terrain_tests {
     fn arming_only_passed_stops_changes_nothing() {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/quad_v2.urdf");
         let m = RobotModel::from_urdf_file(&p, "chassis", quad_kin::QUAD_V2_JOINTS).unwrap();
-        let setup = WorldSetup { chassis_height: 0.35, ..Default::default() };
+        // every joint inside its range at the start: only the drive takes them past a stop
+        let q0: [[f64; JOINTS]; LEGS] = std::array::from_fn(|l| {
+            std::array::from_fn(|j| {
+                let lim = m.legs[l].chain.joints[j].limit;
+                if lim.lower <= 0.0 && 0.0 <= lim.upper { 0.0 } else { 0.5 * (lim.lower + lim.upper) }
+            })
+        });
+        let setup = WorldSetup { chassis_height: 0.35, initial_q: q0, ..Default::default() };
         let mut gated = RobotWorld::new(&m, &setup);
         let mut armed = RobotWorld::new(&m, &setup);
         armed.all_limits_armed = true;

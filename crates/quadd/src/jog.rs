@@ -341,17 +341,7 @@ fn run(
     id.torques(chain, &held_q, &[0.0; 3], &[0.0; 3], &Vector3::new(0.0, 0.0, -cfg.control.gravity_mps2), None, &mut gravity).map_err(|e| e.to_string())?;
     let g = gravity[k];
     let held = if held_torque.is_empty() { f64::NAN } else { held_torque.iter().sum::<f64>() / held_torque.len() as f64 };
-    let verdict = if !held.is_finite() {
-        "unknown"
-    } else if g.abs() < GRAVITY_TELLS_NM {
-        "unclear"
-    } else if (held - g).abs() <= GRAVITY_SHARE * g.abs() + FRICTION_NM {
-        "agrees"
-    } else {
-        // the wrong sign, or far from what the pose the configuration reads needs:
-        // a flipped direction puts the model at the mirrored pose
-        "disagrees"
-    };
+    let verdict = direction_verdict(held, g);
     // where gravity cannot tell, the operator's eye must: confirmed in advance (--yes), or asked
     let confirmed = verdict == "agrees" || (verdict != "disagrees" && reached && (opts.yes || ask_operator(&foot_move, sign)));
     let ok = reached && verdict != "disagrees" && confirmed;
@@ -462,4 +452,39 @@ fn ask_operator(foot_move: &Vector3<f64>, sign: f64) -> bool {
     let _ = std::io::stderr().flush();
     let mut line = String::new();
     std::io::stdin().lock().read_line(&mut line).is_ok() && matches!(line.trim(), "y" | "Y" | "yes")
+}
+
+/// The direction check's verdict from the torque that held the jogged pose and
+/// the gravity torque the model gives at the pose the configuration reads, N·m.
+fn direction_verdict(held_nm: f64, gravity_nm: f64) -> &'static str {
+    if !held_nm.is_finite() {
+        "unknown"
+    } else if gravity_nm.abs() < GRAVITY_TELLS_NM {
+        "unclear"
+    } else if (held_nm - gravity_nm).abs() <= GRAVITY_SHARE * gravity_nm.abs() + FRICTION_NM {
+        "agrees"
+    } else {
+        // the wrong sign, or far from what the pose the configuration reads needs:
+        // a flipped direction puts the model at the mirrored pose
+        "disagrees"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::direction_verdict;
+
+    /// A held torque near gravity's agrees; of the other sign (a flipped direction
+    /// evaluates the mirrored pose) or far off it disagrees; gravity too small to
+    /// tell is unclear; no hold measured is unknown.
+    #[test]
+    fn the_direction_verdict() {
+        assert_eq!(direction_verdict(1.6, 1.65), "agrees");
+        assert_eq!(direction_verdict(1.0, 1.65), "agrees"); // within half of it + 0.2 N·m friction
+        assert_eq!(direction_verdict(-1.6, 1.65), "disagrees");
+        assert_eq!(direction_verdict(0.1, 1.65), "disagrees");
+        assert_eq!(direction_verdict(3.5, 1.65), "disagrees");
+        assert_eq!(direction_verdict(0.1, 0.3), "unclear");
+        assert_eq!(direction_verdict(f64::NAN, 1.65), "unknown");
+    }
 }
