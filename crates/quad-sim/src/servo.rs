@@ -764,9 +764,10 @@ impl SimServo {
         // ISR_DoCurrent), each writing its code over the earlier ones when it binds:
         // servo.max_current_A (limit_either_current), code 99 — brake shorts the
         // windings and is not current-controlled ...
-        let torque = if t.mode != Mode::Brake && torque.abs() > or_default(max_current_a, 100.0).max(0.0) * p.torque_per_amp {
+        let current_cap_nm = or_default(max_current_a, 100.0).max(0.0) * p.torque_per_amp;
+        let torque = if t.mode != Mode::Brake && torque.abs() > current_cap_nm {
             fault_code = codes::LIMIT_MAX_CURRENT;
-            torque.signum() * or_default(max_current_a, 100.0).max(0.0) * p.torque_per_amp
+            torque.signum() * current_cap_nm
         } else {
             torque
         };
