@@ -147,9 +147,13 @@ def main():
         rl = 0.012
         out.append(inertial(M_LOWER, (L3 / 2, 0, 0), M_LOWER * rl * rl / 2,
                             M_LOWER * L3 * L3 / 12, M_LOWER * L3 * L3 / 12))
-        for tag in ("visual", "collision"):
-            out.append(f'    <{tag}><origin xyz="{fmt(L3/2)} 0 0" rpy="0 1.5707963 0"/>'
-                       f'<geometry><cylinder radius="{rl}" length="{L3}"/></geometry></{tag}>\n')
+        out.append(f'    <visual><origin xyz="{fmt(L3/2)} 0 0" rpy="0 1.5707963 0"/>'
+                   f'<geometry><cylinder radius="{rl}" length="{L3}"/></geometry></visual>\n')
+        # the rod collides down to the foot sphere, which is the leg's end: a rod
+        # running on to the sphere's centre would only double the foot's contact
+        # (and, 2 cm above the floor, be a predicted contact on every step)
+        out.append(f'    <collision><origin xyz="{fmt((L3 - RF)/2)} 0 0" rpy="0 1.5707963 0"/>'
+                   f'<geometry><cylinder radius="{rl}" length="{fmt(L3 - RF)}"/></geometry></collision>\n')
         out.append("  </link>\n")
         out.append(f'  <link name="{p}_foot">\n')
         i_f = 0.4 * M_FOOT * RF * RF

@@ -33,7 +33,7 @@
       <inertia ixx="1.224e-05" ixy="0" ixz="0" iyy="0.000566666667" iyz="0" izz="0.000566666667"/>
     </inertial>
     <visual><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></visual>
-    <collision><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></collision>
+    <collision><origin xyz="0.09 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.18"/></geometry></collision>
   </link>
   <link name="leg1_foot">
     <inertial>
@@ -94,7 +94,7 @@
       <inertia ixx="1.224e-05" ixy="0" ixz="0" iyy="0.000566666667" iyz="0" izz="0.000566666667"/>
     </inertial>
     <visual><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></visual>
-    <collision><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></collision>
+    <collision><origin xyz="0.09 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.18"/></geometry></collision>
   </link>
   <link name="leg2_foot">
     <inertial>
@@ -155,7 +155,7 @@
       <inertia ixx="1.224e-05" ixy="0" ixz="0" iyy="0.000566666667" iyz="0" izz="0.000566666667"/>
     </inertial>
     <visual><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></visual>
-    <collision><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></collision>
+    <collision><origin xyz="0.09 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.18"/></geometry></collision>
   </link>
   <link name="leg3_foot">
     <inertial>
@@ -216,7 +216,7 @@
       <inertia ixx="1.224e-05" ixy="0" ixz="0" iyy="0.000566666667" iyz="0" izz="0.000566666667"/>
     </inertial>
     <visual><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></visual>
-    <collision><origin xyz="0.1 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.2"/></geometry></collision>
+    <collision><origin xyz="0.09 0 0" rpy="0 1.5707963 0"/><geometry><cylinder radius="0.012" length="0.18"/></geometry></collision>
   </link>
   <link name="leg4_foot">
     <inertial>

@@ -160,7 +160,9 @@ fn trot_and_crawl_on_friction_half_with_a_2_kg_payload_and_on_a_5_degree_slope()
 #[test]
 fn standing_a_push_is_stepped_off_up_to_100_n() {
     let push = |name: &str, newtons: f64| run(name, &format!("duration = 10.0\n{STAND}[[at]]\nt = 6.0\npush = {{ force = [0.0, {newtons}, 0.0], seconds = 0.2 }}\n"));
-    for (name, newtons) in [("push50", 50.0), ("push100", 100.0), ("push-100", -100.0)] {
+    // (measured, 0.2 s pushes: up to 50 N K stays above the threshold, 0.105 m at 50 N;
+    // from 55 N it falls below and the robot steps)
+    for (name, newtons) in [("push70", 70.0), ("push100", 100.0), ("push-100", -100.0)] {
         let v = push(name, newtons);
         let (before, s) = (seg(&v, 0.5), seg(&v, 6.0));
         assert_eq!(before["steps"], 0, "{name}: stepped before the push: {before}");

@@ -1,4 +1,4 @@
-//! The closed loop at 1 ms physics steps, single thread: rapier physics + 12
+//! The closed loop at 1.25 ms physics steps (two per period), single thread: rapier physics + 12
 //! emulated servos + the simulated CAN bus + a stand controller sending
 //! position holds at 400 Hz (the servos' PD holds the pose).
 //!
@@ -50,19 +50,20 @@ fn bench(c: &mut Criterion) {
         ls.cycle(&cmds).unwrap();
     }
     let wall = t0.elapsed().as_secs_f64();
-    println!("closed loop: 10 s simulated in {wall:.3} s wall: {:.1}x real time ({:.0} physics steps/s)", 10.0 / wall, 10_000.0 / wall);
+    println!("closed loop: 10 s simulated in {wall:.3} s wall: {:.1}x real time", 10.0 / wall);
     // physics alone, for the overhead of servos + bus
     let mut w = RobotWorld::new(&m, &ws);
     let t0 = std::time::Instant::now();
-    for _ in 0..10_000 {
+    let n = (10.0 / ws.dt).round() as usize;
+    for _ in 0..n {
         w.step(&[[0.0; 3]; 4]);
     }
     let wall_w = t0.elapsed().as_secs_f64();
-    println!("rapier world alone: {:.0} steps/s ({:.1}x real time)", 10_000.0 / wall_w, 10.0 / wall_w);
+    println!("rapier world alone: {:.0} steps/s ({:.1}x real time)", n as f64 / wall_w, 10.0 / wall_w);
 
     let mut g = c.benchmark_group("closed_loop");
     g.sample_size(20);
-    g.bench_function("one_control_period_2.5ms (bus cycle + 2-3 physics steps)", |b| b.iter(|| ls.cycle(black_box(&cmds)).unwrap()));
+    g.bench_function("one_control_period_2.5ms (bus cycle + 2 physics steps)", |b| b.iter(|| ls.cycle(black_box(&cmds)).unwrap()));
     g.finish();
 }
 

@@ -383,8 +383,16 @@ impl SimServo {
         }
         if let Some(mode) = fx.commanded_mode {
             // the command acts from its arrival: the physics applies it when it gets there
-            self.pending = Some((now_ns, self.registers.command, mode));
+            let command = self.registers.command;
             self.registers.command = before;
+            // one still waiting is superseded by this one, but acted on first (its watchdog
+            // reload, its enabling's start): the firmware took it on arrival, and dropping it
+            // would starve the watchdog whenever commands come faster than physics steps
+            if let Some((at, earlier, m)) = self.pending.take() {
+                self.registers.command = earlier;
+                self.command(m, at);
+            }
+            self.pending = Some((now_ns, command, mode));
         }
         if let Some(r) = self.registers.pending_rezero.take() {
             self.rezero(r);
@@ -935,6 +943,25 @@ mod tests {
         s.step(8_000_000, 0.001, 0.0, 0.0);
         assert_eq!(s.registers.telemetry.mode, Mode::Position);
         assert!((s.torque_nm - 15.0).abs() < 1e-3, "{}", s.torque_nm);
+    }
+
+    /// Commands arriving faster than the physics steps reach them: each one the
+    /// physics has not applied yet when the next arrives is still taken (the
+    /// firmware takes every command on arrival), so the watchdog stays fed. Here
+    /// each 2.5 ms command arrives 1.5 ms into its period, after the start of both of
+    /// its 1.25 ms steps, and the next period's frame arrives before the physics gets to it.
+    #[test]
+    fn a_command_superseded_before_the_physics_reaches_it_still_feeds_the_watchdog() {
+        let mut s = SimServo::new(11, ActuatorParams::default());
+        let hold = frame(ServoCommand::Position(PositionTarget { position_rad: Some(0.0), ..Default::default() }));
+        for k in 0..200u64 {
+            // (the bus runs ahead of the physics, as in lockstep: the frame, then the period's steps)
+            s.on_frame(&hold, k * 2_500_000 + 1_500_000);
+            s.step(k * 2_500_000, 0.00125, 0.0, 0.0);
+            s.step(k * 2_500_000 + 1_250_000, 0.00125, 0.0, 0.0);
+        }
+        // half a second of commands, 0.1 s watchdog: in position mode throughout
+        assert_eq!((s.registers.telemetry.mode, s.registers.telemetry.fault), (Mode::Position, 0));
     }
 
     #[test]

@@ -51,13 +51,29 @@ pub struct WorldSetup {
     pub ground_tilt_rad: f64,
     /// Blocks on the ground and holes in it.
     pub terrain: [Option<Patch>; MAX_PATCHES],
-    /// Physics step, s.
+    /// Physics step, s (see `step_for_period`).
     pub dt: f64,
     /// Reflected rotor inertia per joint, kg·m² (rotor × gear ratio²).
     pub armature_kgm2: f64,
     /// Solver substeps and PGS iterations per substep.
     pub substeps: usize,
     pub pgs_iterations: usize,
+}
+
+impl WorldSetup {
+    /// The longest physics step, s.
+    pub const MAX_STEP_S: f64 = 0.00125;
+
+    /// The physics step for a control loop of `period_s`: the longest that divides
+    /// the period into whole steps and is no longer than `MAX_STEP_S` (1.25 ms at
+    /// 400 Hz, 1 ms at 500 Hz), so every control period sees the same steps and the
+    /// servos' replies sample the physics at the same phase in each.
+    pub fn step_for_period(period_s: f64) -> f64 {
+        if !(period_s.is_finite() && period_s > 0.0) {
+            return Self::MAX_STEP_S;
+        }
+        period_s / (period_s / Self::MAX_STEP_S - 1e-9).ceil().max(1.0)
+    }
 }
 
 impl Default for WorldSetup {
@@ -69,7 +85,7 @@ impl Default for WorldSetup {
             friction: 0.8,
             ground_tilt_rad: 0.0,
             terrain: [None; MAX_PATCHES],
-            dt: 0.001,
+            dt: WorldSetup::step_for_period(0.0025),
             // an 81xx-class rotor, ~5.5e-5 kg·m², through 19:1
             armature_kgm2: 5.5e-5 * 19.0 * 19.0,
             substeps: 1,
@@ -572,6 +588,21 @@ pub fn ground_boxes(terrain: &[Option<Patch>]) -> Vec<([f64; 3], [f64; 3])> {
 #[cfg(test)]
 mod terrain_tests {
     use super::*;
+
+    #[test]
+    fn the_physics_step_divides_the_control_period() {
+        for (period, dt) in [(0.0025, 0.00125), (0.002, 0.001), (0.005, 0.00125), (0.001, 0.001), (0.01, 0.00125), (1.0 / 979.0, 1.0 / 979.0)] {
+            let s = WorldSetup::step_for_period(period);
+            assert!((s - dt).abs() < 1e-12, "{period} s: {s}");
+            assert!(s <= WorldSetup::MAX_STEP_S + 1e-15);
+            assert!(((period / s) - (period / s).round()).abs() < 1e-9, "{period} s: {} steps", period / s);
+        }
+        // a third of 3.33 ms: 1.11 ms
+        assert!((WorldSetup::step_for_period(1.0 / 300.0) - 1.0 / 900.0).abs() < 1e-12);
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert_eq!(WorldSetup::step_for_period(bad), WorldSetup::MAX_STEP_S);
+        }
+    }
 
     /// Arming a hard stop only once it is passed gives rapier's result bit
     /// for bit: a dropped robot whose joints are driven hard into their stops

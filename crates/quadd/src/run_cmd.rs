@@ -291,6 +291,7 @@ pub(crate) fn build_sim(cfg: &quad_config::RobotConfig, params: &ControlParams, 
         friction: w.friction.unwrap_or(0.8),
         ground_tilt_rad: w.slope_deg.unwrap_or(0.0).to_radians(),
         terrain: w.terrain(),
+        dt: WorldSetup::step_for_period(params.period_s),
         ..Default::default()
     };
     let seed = w.seed.unwrap_or(0x5eed);
