@@ -51,6 +51,15 @@ async def main(path):
         assert mode == 10, f"{i}: position mode, got {mode}"
         assert abs(pos - target[i]) < 0.01, f"{i}: reached {pos}, wanted {target[i]}"
 
+    # current mode (9) from the library: its q current is the torque (0.09 N m/A x 19 at the output)
+    r = await ctl[13].set_current(q_A=0.5, d_A=0.0, query=True)
+    await asyncio.sleep(0.02)
+    r = await ctl[13].set_current(q_A=0.5, d_A=0.0, query=True)
+    mode, torque = r.values[moteus.Register.MODE], r.values[moteus.Register.TORQUE]
+    print(f"servo 13 in current mode: mode {mode} torque {torque:.3f} N m")
+    assert mode == 9 and abs(torque - 0.5 * 0.09 * 19) < 0.02, r
+    await ctl[13].set_stop()
+
     # the diagnostic channel: conf get through the library's stream
     s = moteus.Stream(ctl[13])
     kp = (await s.command(b"conf get servo.pid_position.kp", allow_any_response=True)).decode().strip()

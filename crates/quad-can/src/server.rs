@@ -56,15 +56,17 @@ impl ServerRequest<'_> {
 /// The scaling moteus maps a register's value with at int8/16/32 resolutions.
 pub fn register_scaling(reg: u16) -> &'static moteus_protocol::Scaling {
     match reg {
-        0x001 | 0x006 | 0x020 | 0x026 | 0x130 | 0x131 => &scaling::POSITION,
-        0x002 | 0x021 | 0x028 => &scaling::VELOCITY,
-        0x003 | 0x022 | 0x025 => &scaling::TORQUE,
-        0x004 | 0x005 => &scaling::CURRENT,
+        0x001 | 0x006 | 0x020 | 0x026 | 0x040 | 0x041 | 0x130 | 0x131 => &scaling::POSITION,
+        // (voltage FOC's angle rate is a velocity, in units of π rad/s)
+        0x002 | 0x021 | 0x028 | 0x01e => &scaling::VELOCITY,
+        0x003 | 0x022 | 0x025 | 0x042 | 0x045 => &scaling::TORQUE,
+        0x004 | 0x005 | 0x01c | 0x01d => &scaling::CURRENT,
         0x007 => &scaling::POWER,
         0x00a | 0x00e => &scaling::TEMPERATURE,
-        0x00d => &scaling::VOLTAGE,
-        0x023 | 0x024 | 0x02b => &scaling::PWM,
-        0x027 => &scaling::TIME,
+        0x00d | 0x014..=0x016 | 0x019..=0x01b => &scaling::VOLTAGE,
+        // (voltage FOC's angle is a PWM value, in units of π rad)
+        0x010..=0x012 | 0x018 | 0x023 | 0x024 | 0x02b | 0x043 | 0x044 | 0x047 => &scaling::PWM,
+        0x027 | 0x046 => &scaling::TIME,
         0x029 => &scaling::ACCELERATION,
         _ => &scaling::INT,
     }

@@ -31,6 +31,19 @@ pub struct PositionRegisters {
     /// share the fields above.
     pub bounds_min: f32,
     pub bounds_max: f32,
+    /// The other modes' registers: PWM duties (0x010–0x012), phase voltages
+    /// (0x014–0x016), voltage FOC's angle, voltage and angle rate (0x018, 0x019,
+    /// 0x01e; the angle in units of π rad), dq voltages (0x01a, 0x01b) and the
+    /// current mode's q and d currents (0x01c, 0x01d). All 0 unless written.
+    pub pwm: [f32; 3],
+    pub phase_v: [f32; 3],
+    pub foc_theta: f32,
+    pub foc_voltage: f32,
+    pub foc_theta_rate: f32,
+    pub d_voltage: f32,
+    pub q_voltage: f32,
+    pub q_current: f32,
+    pub d_current: f32,
 }
 
 impl Default for PositionRegisters {
@@ -52,6 +65,15 @@ impl Default for PositionRegisters {
             ilimit_scale: 1.0,
             bounds_min: f32::NAN,
             bounds_max: f32::NAN,
+            pwm: [0.0; 3],
+            phase_v: [0.0; 3],
+            foc_theta: 0.0,
+            foc_voltage: 0.0,
+            foc_theta_rate: 0.0,
+            d_voltage: 0.0,
+            q_voltage: 0.0,
+            q_current: 0.0,
+            d_current: 0.0,
         }
     }
 }
@@ -164,7 +186,10 @@ impl EmulatedServo {
     /// state 1), and under a control loop that applies voltage it is fault 41.
     fn encoder_changed(&mut self) {
         self.pending_rezero = Some(Rezero::Relatch);
-        let voltage_applied = matches!(self.telemetry.mode, Mode::Position | Mode::ZeroVelocity | Mode::StayWithin) || (self.telemetry.mode == Mode::Timeout && self.settings.timeout_mode != 0.0);
+        // (brake shorts the windings: no voltage, as a timeout into stop or brake)
+        let voltage_applied =
+            matches!(self.telemetry.mode, Mode::Pwm | Mode::Voltage | Mode::VoltageFoc | Mode::VoltageDq | Mode::Current | Mode::Position | Mode::ZeroVelocity | Mode::StayWithin | Mode::MeasureInd)
+                || (self.telemetry.mode == Mode::Timeout && !matches!(self.settings.timeout_mode as i32, 0 | 15));
         if voltage_applied {
             (self.telemetry.mode, self.telemetry.fault) = (Mode::Fault, 41);
         }
@@ -203,6 +228,15 @@ impl EmulatedServo {
             0x00d => t.voltage,
             0x00e => t.temperature,
             0x00f => t.fault as f32,
+            0x010..=0x012 => c.pwm[(reg - 0x010) as usize],
+            0x014..=0x016 => c.phase_v[(reg - 0x014) as usize],
+            0x018 => c.foc_theta,
+            0x019 => c.foc_voltage,
+            0x01a => c.d_voltage,
+            0x01b => c.q_voltage,
+            0x01c => c.q_current,
+            0x01d => c.d_current,
+            0x01e => c.foc_theta_rate,
             0x020 => c.position,
             0x021 => c.velocity,
             0x022 => c.feedforward_torque,
@@ -244,6 +278,15 @@ impl EmulatedServo {
                 *c = PositionRegisters::default();
                 effects.commanded_mode = Some(mode);
             }
+            0x010..=0x012 => c.pwm[(reg - 0x010) as usize] = v,
+            0x014..=0x016 => c.phase_v[(reg - 0x014) as usize] = v,
+            0x018 => c.foc_theta = v,
+            0x019 => c.foc_voltage = v,
+            0x01a => c.d_voltage = v,
+            0x01b => c.q_voltage = v,
+            0x01c => c.q_current = v,
+            0x01d => c.d_current = v,
+            0x01e => c.foc_theta_rate = v,
             0x020 => c.position = v,
             0x021 => c.velocity = v,
             0x022 => c.feedforward_torque = v,
@@ -301,7 +344,7 @@ impl EmulatedServo {
             }
         }
         for &(r, v) in req.writes().iter().filter(|(r, _)| *r != 0) {
-            if !mode_ok && ((0x020..=0x02f).contains(&r) || (0x040..=0x04f).contains(&r)) {
+            if !mode_ok && ((0x010..=0x02f).contains(&r) || (0x040..=0x04f).contains(&r)) {
                 continue;
             }
             if let Err(code) = self.write_register(r, v, effects) {
@@ -570,6 +613,14 @@ pub struct Settings {
     pub output_sign: f64,
     pub output_offset: f64,
     pub enable_motor_temperature: bool,
+    pub temperature_margin: f64,
+    pub derate_current_a: f64,
+    pub motor_fault_temperature: f64,
+    pub motor_temperature_margin: f64,
+    pub max_power_w: f64,
+    pub override_board_max_power: bool,
+    pub position_derate: f64,
+    pub motor_poles: f64,
 }
 
 impl Settings {
@@ -596,6 +647,14 @@ impl Settings {
             output_sign: g("motor_position.output.sign"),
             output_offset: g("motor_position.output.offset"),
             enable_motor_temperature: g("servo.enable_motor_temperature") == 1.0,
+            temperature_margin: g("servo.temperature_margin"),
+            derate_current_a: g("servo.derate_current_A"),
+            motor_fault_temperature: g("servo.motor_fault_temperature"),
+            motor_temperature_margin: g("servo.motor_temperature_margin"),
+            max_power_w: g("servo.max_power_W"),
+            override_board_max_power: g("servo.override_board_max_power") == 1.0,
+            position_derate: g("servo.position_derate"),
+            motor_poles: g("motor.poles"),
         }
     }
 }
@@ -645,6 +704,15 @@ pub const CONFIG: &[(&str, ConfKind, f64)] = &[
     ("servo.max_velocity_derate", ConfKind::Float, 2.0),
     ("servo.fault_temperature", ConfKind::Float, 75.0),
     ("servo.enable_motor_temperature", ConfKind::Int, 0.0),
+    ("servo.temperature_margin", ConfKind::Float, 20.0),
+    ("servo.derate_current_A", ConfKind::Float, -20.0),
+    ("servo.motor_fault_temperature", ConfKind::Float, f64::NAN),
+    ("servo.motor_temperature_margin", ConfKind::Float, 20.0),
+    ("servo.max_power_W", ConfKind::Float, f64::NAN),
+    ("servo.override_board_max_power", ConfKind::Int, 0.0),
+    ("servo.position_derate", ConfKind::Float, 0.02),
+    // (the motors' pole count is not published: 14, an estimate)
+    ("motor.poles", ConfKind::Int, 14.0),
     ("servopos.position_min", ConfKind::Float, f64::NAN),
     ("servopos.position_max", ConfKind::Float, f64::NAN),
     ("motor_position.rotor_to_output_ratio", ConfKind::Float, 1.0 / 19.0),

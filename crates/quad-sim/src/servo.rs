@@ -23,6 +23,14 @@ pub mod codes {
     pub const LIMIT_MAX_VOLTAGE: i8 = 98;
     /// Limiting to `servo.max_current_A`.
     pub const LIMIT_MAX_CURRENT: i8 = 99;
+    /// Limiting to the board's power profile or `servo.max_power_W`.
+    pub const LIMIT_MAX_POWER: i8 = 97;
+    /// The current derated for the board (FET) temperature.
+    pub const LIMIT_FET_TEMPERATURE: i8 = 100;
+    /// The current derated for the motor temperature.
+    pub const LIMIT_MOTOR_TEMPERATURE: i8 = 101;
+    /// Current pushing further outside `servopos.position_min/max` derated.
+    pub const LIMIT_POSITION_BOUNDS: i8 = 103;
     /// Bus voltage too low.
     pub const UNDER_VOLTAGE: i8 = 40;
     /// Motor driver fault (how a brown-out usually shows).
@@ -86,6 +94,20 @@ impl ActuatorParams {
     /// 8.27·V / (60·Kt_out), whatever the ratio: 1.79 rev/s (11.3 rad/s) at 22.2 V.
     pub fn no_load_speed_rev_s(&self, bus_v: f64) -> f64 {
         (8.27 * bus_v / (60.0 * self.torque_per_amp)).max(1e-6)
+    }
+
+    /// The q axis' back-EMF per output rev/s, V: power-consistent with the torque
+    /// constant in moteus' amplitude-invariant dq frame (P = 1.5·v·i, so
+    /// 1.5·e·i = τ·ω gives e = 2π·Kt/1.5 per rev/s). At the largest dq voltage
+    /// space-vector PWM reaches, V_bus/√3 (`max_dq_voltage`), it leaves no voltage at
+    /// the same no-load speed as `no_load_speed_rev_s` (8.27 = 9.549·1.5/√3).
+    pub fn bemf_v_per_rev_s(&self) -> f64 {
+        std::f64::consts::TAU * self.torque_per_amp / 1.5
+    }
+
+    /// The largest dq voltage the bridge applies from `bus_v`, V (space-vector PWM).
+    pub fn max_dq_voltage(bus_v: f64) -> f64 {
+        bus_v.max(0.0) / 3f64.sqrt()
     }
 }
 
@@ -250,6 +272,105 @@ fn integrate(integral: &mut f64, increment: f64, ilimit: f64, ilimit_scale: f32)
 /// A configuration value, or `default` when it is unset (NaN).
 fn or_default(v: f64, default: f64) -> f64 {
     if v.is_nan() { default } else { v }
+}
+
+/// Whether the bridge drives the motor in `mode` (the modes a command enters, and
+/// the timeout that follows them).
+fn drives(mode: Mode) -> bool {
+    use Mode::*;
+    matches!(mode, Pwm | Voltage | VoltageFoc | VoltageDq | Current | Position | Timeout | ZeroVelocity | StayWithin | MeasureInd | Brake)
+}
+
+/// A register value, 0 when it is not finite (what the plant is given: never NaN).
+fn finite_or_zero(v: f32) -> f64 {
+    if v.is_finite() { v as f64 } else { 0.0 }
+}
+
+/// What a mode asks of the bridge.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Drive {
+    /// No output (the bridge off).
+    Off,
+    /// The current loop: q and d currents, A, through its limits (ISR_DoCurrent).
+    Current { q_a: f64, d_a: f64 },
+    /// A dq voltage, V, straight to the bridge (the voltage modes; brake is 0, 0).
+    Voltage { d_v: f64, q_v: f64 },
+}
+
+/// The current loop's limits, each writing its code over the earlier ones when it
+/// binds, in the order of bldc_servo_control.h `ISR_DoCurrent`: the servopos bounds
+/// (`limit_q_current`, 103), `servo.max_velocity` (`limit_q_velocity`, 96 in the
+/// derate band, 99 at it), the temperature-derated `servo.max_current_A`
+/// (`limit_either_current`, 100/101 when derating, else 99), then the power (97).
+/// Currents in A, position rev, velocity rev/s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct CurrentLimits {
+    position_min: f64,
+    position_max: f64,
+    position_derate: f64,
+    max_velocity: f64,
+    velocity_derate: f64,
+    max_current_a: f64,
+    /// `servo.max_current_A` derated for temperature, and the code it reports.
+    temperature_limit_a: f64,
+    temperature_code: i8,
+    max_power_w: f64,
+}
+
+impl CurrentLimits {
+    /// (q, d) currents after the limits, and the limit code.
+    fn apply(&self, q_a: f64, d_a: f64, code: i8, position: f64, velocity: f64, p: &ActuatorParams) -> (f64, f64, i8) {
+        let mut code = code;
+        let mut q = q_a;
+        // outside a servopos bound, current pushing further out tapers to zero over servo.position_derate
+        let derate = self.position_derate.max(1e-9);
+        if self.position_max.is_finite() && position > self.position_max && q > 0.0 {
+            q *= (1.0 - (position - self.position_max) / derate).max(0.0);
+            code = codes::LIMIT_POSITION_BOUNDS;
+        } else if self.position_min.is_finite() && position < self.position_min && q < 0.0 {
+            q *= (1.0 - (self.position_min - position) / derate).max(0.0);
+            code = codes::LIMIT_POSITION_BOUNDS;
+        }
+        // beyond servo.max_velocity, current that speeds it up tapers to zero over servo.max_velocity_derate
+        if velocity.abs() >= self.max_velocity && velocity * q >= 0.0 {
+            let fraction = 1.0 - (velocity.abs() - self.max_velocity) / self.velocity_derate.max(1e-9);
+            let cap = (fraction * self.max_current_a).max(0.0);
+            if q.abs() > cap {
+                q = q.signum() * cap;
+                code = if fraction < 1.0 { codes::LIMIT_MAX_VELOCITY } else { codes::LIMIT_MAX_CURRENT };
+            }
+        }
+        // the current limit, derated for temperature, on both axes (the q axis' code first)
+        let cap = self.temperature_limit_a;
+        let mut d = d_a;
+        let (q_code, d_code) = (q.abs() > cap, d.abs() > cap);
+        q = q.clamp(-cap, cap);
+        d = d.clamp(-cap, cap);
+        if q_code || d_code {
+            code = self.temperature_code;
+        }
+        // the power (winding losses and the mechanical power): at the limit or over it,
+        // both currents scaled by limit / power, as the firmware scales them
+        let power = (q * q + d * d) * p.winding_ohm + q * p.torque_per_amp * velocity * std::f64::consts::TAU;
+        if power.abs() >= self.max_power_w {
+            let scale = self.max_power_w / power.abs();
+            q *= scale;
+            d *= scale;
+            code = codes::LIMIT_MAX_POWER;
+        }
+        (q, d, code)
+    }
+}
+
+/// The board's power profile (moteus r4, moteus_hw.cc): 900 W up to 30 V, falling
+/// linearly to 400 W at 38 V; `servo.max_power_W` lowers it, and replaces it with
+/// `servo.override_board_max_power` (bldc_servo.cc).
+fn max_power_w(bus_v: f64, configured_w: f64, override_board: bool) -> f64 {
+    if override_board && configured_w.is_finite() {
+        return configured_w.max(0.0);
+    }
+    let board = (900.0 + (bus_v - 30.0) * (400.0 - 900.0) / (38.0 - 30.0)).clamp(400.0, 900.0);
+    if configured_w.is_finite() { configured_w.max(0.0).min(board) } else { board }
 }
 
 impl SimServo {
@@ -446,9 +567,9 @@ impl SimServo {
                 self.last_command_ns = None;
                 self.entering = None;
             }
-            Mode::Position | Mode::ZeroVelocity | Mode::Brake | Mode::StayWithin if !faulted => {
+            Mode::Pwm | Mode::Voltage | Mode::VoltageFoc | Mode::VoltageDq | Mode::Current | Mode::Position | Mode::ZeroVelocity | Mode::StayWithin | Mode::MeasureInd | Mode::Brake if !faulted => {
                 let current = self.registers.telemetry.mode;
-                let active = matches!(current, Mode::Position | Mode::ZeroVelocity | Mode::Brake | Mode::Timeout | Mode::StayWithin);
+                let active = drives(current);
                 self.target = (mode == Mode::Position && c.position.is_finite()).then_some(c.position as f64);
                 self.last_command_ns = Some(now_ns);
                 if mode == Mode::Position {
@@ -564,6 +685,10 @@ impl SimServo {
         let fault_temperature = or_default(self.registers.settings.fault_temperature, 75.0);
         let velocity_derate = or_default(self.registers.settings.max_velocity_derate, 2.0).max(1e-6);
         let max_current_a = self.registers.settings.max_current_a;
+        let st = self.registers.settings;
+        // a motor thermistor only when configured (servo.enable_motor_temperature);
+        // the model has one thermal node, the windings, read as both temperatures
+        let motor_fault_temperature = if st.enable_motor_temperature { st.motor_fault_temperature } else { f64::NAN };
         let supply = self.fault.supply_v.unwrap_or(p.supply_v);
         let c = self.registers.command;
         // encoder: quantised, with the output offset
@@ -596,7 +721,7 @@ impl SimServo {
             Some(codes::MOTOR_DRIVER)
         } else if supply > max_voltage {
             Some(codes::OVER_VOLTAGE)
-        } else if self.temperature_c > fault_temperature {
+        } else if self.temperature_c > fault_temperature || self.temperature_c > motor_fault_temperature {
             Some(codes::OVER_TEMPERATURE)
         } else {
             None
@@ -628,7 +753,32 @@ impl SimServo {
             }
         }
         let mut fault_code: i8 = if t.mode == Mode::Fault { t.fault } else { 0 };
-        let torque = match t.mode {
+        // servo.max_current_A derated over servo.temperature_margin below the fault
+        // temperature, towards servo.derate_current_A there (limit_either_current);
+        // the motor's the same when its thermistor and fault temperature are set
+        let max_current = or_default(max_current_a, 100.0).max(0.0);
+        let margin = |m: f64| or_default(m, 20.0).max(1e-6);
+        let mut fraction = (self.temperature_c - (fault_temperature - margin(st.temperature_margin))) / margin(st.temperature_margin);
+        let mut temperature_code = if fraction > 0.0 { codes::LIMIT_FET_TEMPERATURE } else { codes::LIMIT_MAX_CURRENT };
+        if motor_fault_temperature.is_finite() {
+            let motor = (self.temperature_c - (motor_fault_temperature - margin(st.motor_temperature_margin))) / margin(st.motor_temperature_margin);
+            if motor > fraction {
+                (fraction, temperature_code) = (motor, codes::LIMIT_MOTOR_TEMPERATURE);
+            }
+        }
+        let derated = (fraction * (or_default(st.derate_current_a, -20.0) - max_current) + max_current).max(0.0);
+        let limits = CurrentLimits {
+            position_min: servo_min,
+            position_max: servo_max,
+            position_derate: or_default(st.position_derate, 0.02),
+            max_velocity,
+            velocity_derate,
+            max_current_a: max_current,
+            temperature_limit_a: max_current.min(derated),
+            temperature_code,
+            max_power_w: max_power_w(supply, st.max_power_w, st.override_board_max_power),
+        };
+        let drive = match t.mode {
             Mode::Position => {
                 let Prepared { velocity_limit: vlim, accel_limit: alim, velocity: vcmd, stop } = self.prepared;
                 let max_dv = alim.map_or(f64::INFINITY, |a| a * dt);
@@ -699,20 +849,9 @@ impl SimServo {
                 let ff = if c.feedforward_torque.is_finite() { c.feedforward_torque as f64 } else { 0.0 };
                 let kps = if c.kp_scale.is_finite() { c.kp_scale as f64 } else { 1.0 };
                 let kds = if c.kd_scale.is_finite() { c.kd_scale as f64 } else { 1.0 };
-                let mut tau = kp * kps * e + kd * kds * (v_ref - vel_rev_s) + ff + self.integral;
-                tau = limit_to_max_torque(tau, c.maximum_torque, p.peak_torque_nm, &mut fault_code);
-                // beyond servo.max_velocity, current that speeds it up tapers to zero over
-                // servo.max_velocity_derate (bldc_servo_control.h limit_q_velocity): code 96
-                // when it clamps, over any other limit's code
-                if vel_rev_s.abs() >= max_velocity && tau * vel_rev_s > 0.0 {
-                    let derate = (1.0 - (vel_rev_s.abs() - max_velocity) / velocity_derate).clamp(0.0, 1.0);
-                    let cap = (derate * or_default(max_current_a, 100.0).max(0.0) * p.torque_per_amp).min(p.peak_torque_nm);
-                    if tau.abs() > cap {
-                        tau = tau.signum() * cap;
-                        fault_code = codes::LIMIT_MAX_VELOCITY;
-                    }
-                }
-                tau
+                let tau = kp * kps * e + kd * kds * (v_ref - vel_rev_s) + ff + self.integral;
+                let tau = limit_to_max_torque(tau, c.maximum_torque, p.peak_torque_nm, &mut fault_code);
+                Drive::Current { q_a: tau / p.torque_per_amp, d_a: 0.0 }
             }
             // damping −kd·kd_scale·v with the last command's kd_scale, capped at
             // servo.timeout_max_torque_Nm (code 102 when it binds): zero-velocity mode, and
@@ -720,18 +859,25 @@ impl SimServo {
             Mode::ZeroVelocity | Mode::Timeout => {
                 let kds = if c.kd_scale.is_finite() { c.kd_scale as f64 } else { 1.0 };
                 let damp = -kd * kds * vel_rev_s;
-                let (tau, cap) = match (t.mode, timeout_mode) {
-                    (Mode::Timeout, 0) => (0.0, f64::INFINITY),
-                    (Mode::Timeout, 15) => (-kd * vel_rev_s, p.peak_torque_nm),
-                    (Mode::Timeout, 10) => (kp * (self.setpoint_pos - pos) + damp, timeout_max),
-                    _ => (damp, timeout_max),
+                let hold = match (t.mode, timeout_mode) {
+                    (Mode::Timeout, 0) => None,
+                    (Mode::Timeout, 10) => Some(kp * (self.setpoint_pos - pos) + damp),
+                    // (the windings shorted: no current control)
+                    (Mode::Timeout, 15) => return self.finish(Drive::Voltage { d_v: 0.0, q_v: 0.0 }, fault_code, dt, pos, vel_rev_s, supply, &limits),
+                    _ => Some(damp),
                 };
-                let cap = cap.min(p.peak_torque_nm);
-                if tau.abs() > cap {
-                    fault_code = codes::LIMIT_MAX_TORQUE;
-                    tau.signum() * cap
-                } else {
-                    tau
+                match hold {
+                    None => Drive::Off,
+                    Some(tau) => {
+                        let cap = timeout_max.min(p.peak_torque_nm);
+                        let tau = if tau.abs() > cap {
+                            fault_code = codes::LIMIT_MAX_TORQUE;
+                            tau.signum() * cap
+                        } else {
+                            tau
+                        };
+                        Drive::Current { q_a: tau / p.torque_per_amp, d_a: 0.0 }
+                    }
                 }
             }
             // stay within (13, bldc_servo_control.h): inside the bounds only the feed-forward
@@ -759,50 +905,106 @@ impl SimServo {
                     }
                 };
                 tau = limit_to_max_torque(tau, c.maximum_torque, p.peak_torque_nm, &mut fault_code);
-                tau
+                Drive::Current { q_a: tau / p.torque_per_amp, d_a: 0.0 }
             }
-            // brake (15): the windings shorted, the back-EMF's current against the motion
-            Mode::Brake => {
-                let damping = p.torque_per_amp * p.torque_per_amp / p.winding_ohm * std::f64::consts::TAU;
-                (-damping * vel_rev_s).clamp(-p.peak_torque_nm, p.peak_torque_nm)
+            // current (9): the commanded q and d currents (0x01c, 0x01d)
+            Mode::Current => Drive::Current { q_a: finite_or_zero(c.q_current), d_a: finite_or_zero(c.d_current) },
+            // the voltage modes go to the bridge without the current loop: voltage dq
+            // (8) as given; voltage FOC (7) a vector at θ (0x018, units of π rad),
+            // turning at 0x01e (π rad/s) from the command; phase voltages (6) and PWM
+            // duties (5, of the bus) through Clarke's transform; all at the rotor's
+            // electrical angle (`motor.poles`)
+            Mode::VoltageDq => Drive::Voltage { d_v: finite_or_zero(c.d_voltage), q_v: finite_or_zero(c.q_voltage) },
+            Mode::VoltageFoc => {
+                let since_s = now_ns.saturating_sub(self.last_command_ns.unwrap_or(now_ns)) as f64 * 1e-9;
+                let theta = std::f64::consts::PI * (finite_or_zero(c.foc_theta) + finite_or_zero(c.foc_theta_rate) * since_s);
+                let v = finite_or_zero(c.foc_voltage);
+                self.park(v * theta.cos(), v * theta.sin(), true_pos_rev)
             }
-            _ => 0.0,
+            Mode::Voltage | Mode::Pwm => {
+                let scale = if t.mode == Mode::Pwm { supply } else { 1.0 };
+                let [a, b, cc] = (if t.mode == Mode::Pwm { c.pwm } else { c.phase_v }).map(|x| finite_or_zero(x) * scale);
+                self.park((2.0 * a - b - cc) / 3.0, (b - cc) / 3f64.sqrt(), true_pos_rev)
+            }
+            // measuring inductance (14): a square wave of 0x01a volts on the d axis,
+            // modelled by its amplitude: d current and heat, no torque
+            Mode::MeasureInd => Drive::Voltage { d_v: finite_or_zero(c.d_voltage), q_v: 0.0 },
+            // brake (15): the windings shorted, the back-EMF's current against the
+            // motion; not current-controlled, so no current limit applies
+            Mode::Brake => Drive::Voltage { d_v: 0.0, q_v: 0.0 },
+            _ => Drive::Off,
         };
-        // The current loop's own limits, after the mode's (bldc_servo_control.h
-        // ISR_DoCurrent), each writing its code over the earlier ones when it binds:
-        // servo.max_current_A (limit_either_current), code 99 — brake shorts the
-        // windings and is not current-controlled ...
-        let current_cap_nm = or_default(max_current_a, 100.0).max(0.0) * p.torque_per_amp;
-        let torque = if t.mode != Mode::Brake && torque.abs() > current_cap_nm {
-            fault_code = codes::LIMIT_MAX_CURRENT;
-            torque.signum() * current_cap_nm
-        } else {
-            torque
-        };
-        // ... then the supply voltage (limit_to_max_voltage), code 98: the motor's
-        // torque–speed envelope, back-EMF leaving no voltage to drive current at the
-        // no-load speed, so torque that speeds the output up falls linearly to zero
-        // there (braking torque is not limited); see `no_load_speed_rev_s`
+        self.finish(drive, fault_code, dt, pos, vel_rev_s, supply, &limits);
+    }
+
+    /// The dq voltage of a stator voltage (α, β), V, at the rotor's electrical angle.
+    fn park(&self, alpha: f64, beta: f64, true_pos_rev: f64) -> Drive {
+        let ratio = or_default(self.registers.settings.rotor_to_output_ratio, 1.0 / 19.0);
+        let poles = or_default(self.registers.settings.motor_poles, 14.0).max(2.0);
+        let rotor_rev = if ratio != 0.0 { true_pos_rev / ratio } else { 0.0 };
+        let theta_e = (rotor_rev * 0.5 * poles).rem_euclid(1.0) * std::f64::consts::TAU;
+        let (sn, cs) = theta_e.sin_cos();
+        Drive::Voltage { d_v: alpha * cs + beta * sn, q_v: -alpha * sn + beta * cs }
+    }
+
+    /// The bridge's output from a mode's drive: the current loop's limits, the
+    /// supply's, the winding, heating and the telemetry.
+    #[allow(clippy::too_many_arguments)]
+    fn finish(&mut self, drive: Drive, mut fault_code: i8, dt: f64, pos: f64, vel_rev_s: f64, supply: f64, limits: &CurrentLimits) {
+        let p = self.params;
         let v_nl = p.no_load_speed_rev_s(supply);
-        let torque = if torque * vel_rev_s > 0.0 {
-            let cap = p.peak_torque_nm * (1.0 - vel_rev_s.abs() / v_nl).max(0.0);
-            if torque.abs() > cap {
-                fault_code = codes::LIMIT_MAX_VOLTAGE;
+        let (torque, q_a, d_a) = match drive {
+            Drive::Off => (0.0, 0.0, 0.0),
+            Drive::Current { q_a, d_a } => {
+                let (q_a, d_a, code) = limits.apply(q_a, d_a, fault_code, pos, vel_rev_s, &p);
+                fault_code = code;
+                let torque = (q_a * p.torque_per_amp).clamp(-p.peak_torque_nm, p.peak_torque_nm);
+                // ... then the supply voltage (limit_to_max_voltage), code 98: the motor's
+                // torque–speed envelope, back-EMF leaving no voltage to drive current at the
+                // no-load speed, so torque that speeds the output up falls linearly to zero
+                // there (braking torque is not limited); see `no_load_speed_rev_s`
+                let torque = if torque * vel_rev_s > 0.0 {
+                    let cap = p.peak_torque_nm * (1.0 - vel_rev_s.abs() / v_nl).max(0.0);
+                    if torque.abs() > cap {
+                        fault_code = codes::LIMIT_MAX_VOLTAGE;
+                    }
+                    torque.clamp(-cap, cap)
+                } else {
+                    torque
+                };
+                (torque, torque / p.torque_per_amp, d_a)
             }
-            torque.clamp(-cap, cap)
-        } else {
-            torque
+            Drive::Voltage { d_v, q_v } => {
+                // the bridge reaches V_bus/√3; the winding's current is what the voltage
+                // drives against the back-EMF (its inductance's µs are below a step)
+                let (mut d_v, mut q_v) = (d_v, q_v);
+                let reach = ActuatorParams::max_dq_voltage(supply);
+                let len = d_v.hypot(q_v);
+                if len > reach {
+                    (d_v, q_v) = (d_v * reach / len, q_v * reach / len);
+                }
+                let q_a = (q_v - p.bemf_v_per_rev_s() * vel_rev_s) / p.winding_ohm;
+                let d_a = d_v / p.winding_ohm;
+                // the actuator's own torque–speed envelope and peak, whatever drives it
+                let mut torque = (q_a * p.torque_per_amp).clamp(-p.peak_torque_nm, p.peak_torque_nm);
+                if torque * vel_rev_s > 0.0 {
+                    let cap = p.peak_torque_nm * (1.0 - vel_rev_s.abs() / v_nl).max(0.0);
+                    torque = torque.clamp(-cap, cap);
+                }
+                (torque, torque / p.torque_per_amp, d_a)
+            }
         };
         // electrical and thermal
-        let current = torque / p.torque_per_amp;
-        let power = current * current * p.winding_ohm;
-        let v = supply - current.abs() * p.supply_ohm * 0.1;
+        let power = (q_a * q_a + d_a * d_a) * p.winding_ohm;
+        let v = supply - q_a.abs() * p.supply_ohm * 0.1;
         let ss = p.ambient_c + power * p.thermal_c_per_w;
         self.temperature_c += (ss - self.temperature_c) * (dt / p.thermal_tau_s).min(1.0);
+        let t = &mut self.registers.telemetry;
         t.position = pos as f32;
         t.velocity = vel_rev_s as f32;
         t.torque = torque as f32;
-        t.q_current = current as f32;
+        t.q_current = q_a as f32;
+        t.d_current = d_a as f32;
         t.voltage = v as f32;
         t.temperature = self.temperature_c as f32;
         t.motor_temperature = self.temperature_c as f32;
@@ -1024,6 +1226,34 @@ mod tests {
         f
     }
 
+    /// A frame writing `mode` and float registers (each its own write block).
+    fn mode_with(mode: Mode, regs: &[(u32, f32)]) -> quad_can::CanFdFrame {
+        let mut f = mode_frame(mode);
+        let mut w = moteus_protocol::WriteCanData::new(&mut f);
+        for &(r, v) in regs {
+            w.write_u8(0x0d); // write, float, one register
+            w.write_varuint(r);
+            w.write_f32(v);
+        }
+        f
+    }
+
+    /// A servo put in `mode` with `regs` from stopped (through enabling), at `x` rev.
+    fn in_mode(mode: Mode, regs: &[(u32, f32)], x: f64, config: &[(&str, f64)], params: ActuatorParams) -> SimServo {
+        let mut s = SimServo::new(11, params);
+        for (k, v) in config {
+            s.registers.set_config(k, *v);
+        }
+        s.step(0, 0.001, x, 0.0);
+        // (homed: the output reads the true angle)
+        s.rezero_to_truth();
+        s.on_frame(&mode_with(mode, regs), 1);
+        for k in 1..=4 {
+            s.step(k * 1_000_000, 0.001, x, 0.0);
+        }
+        s
+    }
+
     fn console(s: &mut SimServo, text: &str, at_ns: u64) {
         let mut f = quad_can::CanFdFrame::new();
         f.arbitration_id = 0x000b;
@@ -1176,6 +1406,189 @@ mod tests {
         let mut s = commanded(PositionTarget { position_rad: Some(0.0), ..Default::default() }, 0.0, 5, &[]);
         let (_, c) = at(&mut s, 0.0, 6);
         assert_eq!(c, 0);
+    }
+
+    const KT: f64 = 0.09 * 19.0;
+
+    /// Current mode (9): the q current (0x01c) is the torque, the d current (0x01d)
+    /// only heats; a non-finite current is none (never a NaN torque).
+    #[test]
+    fn current_mode_drives_the_commanded_q_current() {
+        let mut s = in_mode(Mode::Current, &[(0x01c, 5.0), (0x01d, 3.0)], 0.0, &[], ActuatorParams::default());
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        let t = s.registers.telemetry;
+        assert!((s.torque_nm - 5.0 * KT).abs() < 1e-9 && t.q_current == 5.0 && t.d_current == 3.0 && t.fault == 0, "{} {t:?}", s.torque_nm);
+        let mut s = in_mode(Mode::Current, &[(0x01c, f32::NAN)], 0.0, &[], ActuatorParams::default());
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert_eq!((s.registers.telemetry.mode, s.torque_nm), (Mode::Current, 0.0), "{:?}", s.registers.telemetry);
+        // written without a mode, the current registers are ignored (moteus_controller.cc)
+        let mut f = quad_can::CanFdFrame::new();
+        f.arbitration_id = 0x000b;
+        let mut w = moteus_protocol::WriteCanData::new(&mut f);
+        w.write_u8(0x0d);
+        w.write_varuint(0x01c);
+        w.write_f32(9.0);
+        s.on_frame(&f, 5_500_000);
+        assert!(s.registers.command.q_current.is_nan(), "{}", s.registers.command.q_current);
+    }
+
+    /// bldc_servo_control.h limit_q_current: outside servopos.position_max, q
+    /// current pushing further out tapers to zero over servo.position_derate,
+    /// code 103; current back towards the range is not limited.
+    #[test]
+    fn current_out_past_a_servopos_bound_tapers_with_code_103() {
+        let cfg = [("servopos.position_max", 0.1), ("servo.position_derate", 0.02)];
+        let at = |x: f64, q: f32| {
+            let mut s = in_mode(Mode::Current, &[(0x01c, q)], x, &cfg, ActuatorParams::default());
+            s.step(5_000_000, 0.001, x, 0.0);
+            (s.torque_nm / KT, s.registers.telemetry.fault)
+        };
+        let (q, c) = at(0.11, 4.0);
+        assert!((q - 2.0).abs() < 1e-3 && c == codes::LIMIT_POSITION_BOUNDS, "{q} {c}");
+        let (q, c) = at(0.13, 4.0);
+        assert!(q == 0.0 && c == codes::LIMIT_POSITION_BOUNDS, "{q} {c}");
+        let (q, c) = at(0.13, -4.0);
+        assert!((q + 4.0).abs() < 1e-9 && c == 0, "{q} {c}");
+        let (q, c) = at(0.09, 4.0);
+        assert!((q - 4.0).abs() < 1e-9 && c == 0, "{q} {c}");
+    }
+
+    /// limit_q_velocity in every current-controlled mode, not position mode only:
+    /// beyond servo.max_velocity the q current that speeds it up is capped at
+    /// servo.max_current_A scaled down over servo.max_velocity_derate, code 96.
+    #[test]
+    fn the_velocity_derate_binds_in_current_mode_too() {
+        let cfg = [("servo.max_velocity", 0.5), ("servo.max_velocity_derate", 0.4), ("servo.max_current_A", 20.0)];
+        let mut s = in_mode(Mode::Current, &[(0x01c, 15.0)], 0.0, &cfg, ActuatorParams::default());
+        s.step(5_000_000, 0.001, 0.0, 0.7);
+        // half way through the band: 10 A
+        assert!((s.torque_nm / KT - 10.0).abs() < 1e-9 && s.registers.telemetry.fault == codes::LIMIT_MAX_VELOCITY, "{} {}", s.torque_nm / KT, s.registers.telemetry.fault);
+        // against the motion: not limited
+        s.step(6_000_000, 0.001, 0.0, -0.7);
+        assert!((s.torque_nm / KT - 15.0).abs() < 1e-9, "{}", s.torque_nm / KT);
+    }
+
+    /// limit_either_current: from servo.temperature_margin below
+    /// servo.fault_temperature the current limit falls from servo.max_current_A
+    /// towards servo.derate_current_A at the fault temperature, code 100; the
+    /// motor's own (101) when its thermistor and fault temperature are set and it is
+    /// the further derated; without the thermistor the motor settings do nothing.
+    #[test]
+    fn temperature_derates_the_current_limit_with_codes_100_and_101() {
+        let hot = ActuatorParams { ambient_c: 65.0, ..Default::default() };
+        let base = [("servo.max_current_A", 10.0), ("servo.derate_current_A", 0.0), ("servo.fault_temperature", 75.0), ("servo.temperature_margin", 20.0)];
+        let run = |extra: &[(&str, f64)]| {
+            let cfg: Vec<(&str, f64)> = base.iter().chain(extra).copied().collect();
+            let mut s = in_mode(Mode::Current, &[(0x01c, 8.0)], 0.0, &cfg, hot);
+            s.step(5_000_000, 0.001, 0.0, 0.0);
+            (s.torque_nm / KT, s.registers.telemetry.fault)
+        };
+        // 65 °C is half way from 55 to 75: half way from 10 A to 0
+        let (q, c) = run(&[]);
+        assert!((q - 5.0).abs() < 1e-3 && c == codes::LIMIT_FET_TEMPERATURE, "{q} {c}");
+        // the motor's 20 °C below 70: three quarters of the way, 2.5 A
+        let motor = [("servo.enable_motor_temperature", 1.0), ("servo.motor_fault_temperature", 70.0), ("servo.motor_temperature_margin", 20.0)];
+        let (q, c) = run(&motor);
+        assert!((q - 2.5).abs() < 1e-3 && c == codes::LIMIT_MOTOR_TEMPERATURE, "{q} {c}");
+        let (q, c) = run(&motor[1..]);
+        assert!((q - 5.0).abs() < 1e-3 && c == codes::LIMIT_FET_TEMPERATURE, "no thermistor: {q} {c}");
+        // cool: no derating, the 8 A within servo.max_current_A
+        let mut s = in_mode(Mode::Current, &[(0x01c, 8.0)], 0.0, &base, ActuatorParams::default());
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert!((s.torque_nm / KT - 8.0).abs() < 1e-9 && s.registers.telemetry.fault == 0);
+        // a motor above its own fault temperature: over temperature, no torque
+        let mut s = in_mode(Mode::Current, &[(0x01c, 8.0)], 0.0, &[("servo.enable_motor_temperature", 1.0), ("servo.motor_fault_temperature", 60.0)], hot);
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert_eq!((s.registers.telemetry.mode, s.registers.telemetry.fault, s.torque_nm), (Mode::Fault, codes::OVER_TEMPERATURE, 0.0));
+    }
+
+    /// The power limit (97): at or over the board's profile or servo.max_power_W,
+    /// both currents scaled by limit / power.
+    #[test]
+    fn the_power_limit_scales_the_current_with_code_97() {
+        // the profile (moteus r4): 900 W to 30 V, 400 W from 38 V; the setting lowers it, the override replaces it
+        assert_eq!(max_power_w(22.2, f64::NAN, false), 900.0);
+        assert_eq!(max_power_w(34.0, f64::NAN, false), 650.0);
+        assert_eq!(max_power_w(44.0, f64::NAN, false), 400.0);
+        assert_eq!(max_power_w(22.2, 50.0, false), 50.0);
+        assert_eq!(max_power_w(22.2, 1000.0, false), 900.0);
+        assert_eq!(max_power_w(22.2, 1000.0, true), 1000.0);
+        let cfg = [("servo.max_power_W", 50.0)];
+        // stalled, 10 A is 10 W in the winding: within
+        let mut s = in_mode(Mode::Current, &[(0x01c, 10.0)], 0.0, &cfg, ActuatorParams::default());
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert!((s.torque_nm / KT - 10.0).abs() < 1e-9 && s.registers.telemetry.fault == 0);
+        // at 1 rev/s the same current is 10 W + 107 W of work: scaled to 50 W's share
+        s.step(6_000_000, 0.001, 0.0, 1.0);
+        let power = 10.0 + 10.0 * KT * std::f64::consts::TAU;
+        assert!((s.torque_nm / KT - 10.0 * 50.0 / power).abs() < 1e-6 && s.registers.telemetry.fault == codes::LIMIT_MAX_POWER, "{} {}", s.torque_nm / KT, s.registers.telemetry.fault);
+    }
+
+    /// The voltage modes drive the winding against the back-EMF, without the
+    /// current loop: dq voltage (8) as given, capped at V_bus/√3; voltage FOC (7) at
+    /// its angle against the rotor's electrical angle; phase voltages (6) and PWM
+    /// duties (5) through Clarke's transform; measuring inductance (14) d only.
+    #[test]
+    fn the_voltage_modes_drive_the_winding_against_the_back_emf() {
+        let p = ActuatorParams::default();
+        let q_of = |s: &SimServo| s.torque_nm / KT;
+        // dq: 1 V on q at rest is 10 A through 0.1 Ω
+        let mut s = in_mode(Mode::VoltageDq, &[(0x01b, 1.0)], 0.0, &[], p);
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert!((q_of(&s) - 10.0).abs() < 1e-6, "{}", q_of(&s));
+        // turning at 1/Ke rev/s, the back-EMF takes the whole volt: no current
+        s.step(6_000_000, 0.001, 0.0, 1.0 / p.bemf_v_per_rev_s());
+        assert!(q_of(&s).abs() < 1e-6, "{}", q_of(&s));
+        // (at V_bus/√3 it reaches the no-load speed of the current modes' envelope)
+        assert!((ActuatorParams::max_dq_voltage(22.2) / p.bemf_v_per_rev_s() - p.no_load_speed_rev_s(22.2)).abs() < 1e-3);
+        // 0.5 V on d: 5 A of d current, no torque
+        let mut s = in_mode(Mode::VoltageDq, &[(0x01a, 0.5)], 0.0, &[], p);
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert!(s.torque_nm.abs() < 1e-9 && (s.registers.telemetry.d_current - 5.0).abs() < 1e-5);
+        // FOC: at the rotor's angle 0, a vector at π/2 is all q; at a quarter electrical turn, all d
+        let mut s = in_mode(Mode::VoltageFoc, &[(0x018, 0.5), (0x019, 1.0)], 0.0, &[], p);
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert!((q_of(&s) - 10.0).abs() < 1e-6, "{}", q_of(&s));
+        let quarter = (1.0 / 19.0) / 7.0 / 4.0;
+        s.step(6_000_000, 0.001, quarter, 0.0);
+        assert!(q_of(&s).abs() < 1e-6 && (s.registers.telemetry.d_current - 10.0).abs() < 1e-4, "{} {}", q_of(&s), s.registers.telemetry.d_current);
+        // the angle turns at 0x01e (π rad/s): half a second at 1 is π/2 on, a quarter
+        // turn ahead of the rotor's again: all q
+        let mut s = in_mode(Mode::VoltageFoc, &[(0x018, 0.5), (0x019, 1.0), (0x01e, 1.0)], quarter, &[], p);
+        s.step(500_000_001, 0.001, quarter, 0.0);
+        assert!((q_of(&s) - 10.0).abs() < 1e-3, "{}", q_of(&s));
+        // phases: 0, +√3/2, −√3/2 V is 1 V on β: q at angle 0
+        let h = 3f32.sqrt() / 2.0;
+        let mut s = in_mode(Mode::Voltage, &[(0x014, 0.0), (0x015, h), (0x016, -h)], 0.0, &[], p);
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert!((q_of(&s) - 10.0).abs() < 1e-4, "{}", q_of(&s));
+        // PWM: duties of the bus, the common mode cancels
+        let x = h / 22.2;
+        let mut s = in_mode(Mode::Pwm, &[(0x010, 0.5), (0x011, 0.5 + x), (0x012, 0.5 - x)], 0.0, &[], p);
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert!((q_of(&s) - 10.0).abs() < 1e-3, "{}", q_of(&s));
+        // far beyond the bridge's reach: capped at V_bus/√3 and the actuator's peak
+        let mut s = in_mode(Mode::VoltageDq, &[(0x01b, 100.0)], 0.0, &[], p);
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert_eq!(s.torque_nm, p.peak_torque_nm);
+        // measuring inductance: d only
+        let mut s = in_mode(Mode::MeasureInd, &[(0x01a, 0.5)], 0.0, &[], p);
+        s.step(5_000_000, 0.001, 0.0, 0.0);
+        assert!(s.torque_nm.abs() < 1e-9 && (s.registers.telemetry.d_current - 5.0).abs() < 1e-5);
+    }
+
+    /// A timeout into brake (servo.timeout_mode 15) shorts the windings: no current
+    /// loop, so servo.max_current_A does not cap it and it reports no 99.
+    #[test]
+    fn a_timeout_into_brake_is_not_current_limited() {
+        let mut s =
+            commanded(PositionTarget { position_rad: Some(0.0), ..Default::default() }, 0.0, 5, &[("servo.timeout_mode", 15.0), ("servo.max_current_A", 1.0), ("servo.default_timeout_s", 0.01)]);
+        s.registers.set_config("servo.default_timeout_s", 0.01);
+        s.step(200_000_000, 0.001, 0.0, 0.1);
+        let p = ActuatorParams::default();
+        let expected = -KT * p.bemf_v_per_rev_s() * 0.1 / p.winding_ohm;
+        assert_eq!(s.registers.telemetry.mode, Mode::Timeout);
+        assert!((s.torque_nm - expected).abs() < 1e-9 && s.torque_nm.abs() > 1.0 * KT && s.registers.telemetry.fault == 0, "{} {expected} {}", s.torque_nm, s.registers.telemetry.fault);
     }
 
     /// Brake mode (15): the windings shorted, a torque against the motion only.
