@@ -186,10 +186,12 @@ impl EmulatedServo {
     /// state 1), and under a control loop that applies voltage it is fault 41.
     fn encoder_changed(&mut self) {
         self.pending_rezero = Some(Rezero::Relatch);
-        // (brake shorts the windings: no voltage, as a timeout into stop or brake)
-        let voltage_applied =
-            matches!(self.telemetry.mode, Mode::Pwm | Mode::Voltage | Mode::VoltageFoc | Mode::VoltageDq | Mode::Current | Mode::Position | Mode::ZeroVelocity | Mode::StayWithin | Mode::MeasureInd)
-                || (self.telemetry.mode == Mode::Timeout && !matches!(self.settings.timeout_mode as i32, 0 | 15));
+        // (the modes that compute the phase voltages from the encoder's angle,
+        // bldc_servo_control.h ISR_CalculatePhaseVoltage: not PWM, phase voltage or
+        // voltage FOC, which take no angle; brake shorts the windings, as a timeout
+        // into stop or brake)
+        let voltage_applied = matches!(self.telemetry.mode, Mode::VoltageDq | Mode::Current | Mode::Position | Mode::ZeroVelocity | Mode::StayWithin | Mode::MeasureInd)
+            || (self.telemetry.mode == Mode::Timeout && !matches!(self.settings.timeout_mode as i32, 0 | 15));
         if voltage_applied {
             (self.telemetry.mode, self.telemetry.fault) = (Mode::Fault, 41);
         }

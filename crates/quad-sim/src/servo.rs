@@ -235,6 +235,8 @@ pub struct SimServo {
     pending: Option<(u64, crate::moteus::PositionRegisters, Mode)>,
     integral: f64,
     last_command_ns: Option<u64>,
+    /// When the servo last entered a mode it drives (after enabling), ns.
+    entered_ns: u64,
     /// The torque the servo applies this step, N·m (for the plant).
     pub torque_nm: f64,
     temperature_c: f64,
@@ -320,16 +322,17 @@ struct CurrentLimits {
 impl CurrentLimits {
     /// (q, d) currents after the limits, and the limit code.
     fn apply(&self, q_a: f64, d_a: f64, code: i8, position: f64, velocity: f64, p: &ActuatorParams) -> (f64, f64, i8) {
-        let mut code = code;
+        // the q axis' chain has its own code; the d axis' counts only when q's has none
+        let mut q_code = 0;
         let mut q = q_a;
         // outside a servopos bound, current pushing further out tapers to zero over servo.position_derate
         let derate = self.position_derate.max(1e-9);
         if self.position_max.is_finite() && position > self.position_max && q > 0.0 {
             q *= (1.0 - (position - self.position_max) / derate).max(0.0);
-            code = codes::LIMIT_POSITION_BOUNDS;
+            q_code = codes::LIMIT_POSITION_BOUNDS;
         } else if self.position_min.is_finite() && position < self.position_min && q < 0.0 {
             q *= (1.0 - (self.position_min - position) / derate).max(0.0);
-            code = codes::LIMIT_POSITION_BOUNDS;
+            q_code = codes::LIMIT_POSITION_BOUNDS;
         }
         // beyond servo.max_velocity, current that speeds it up tapers to zero over servo.max_velocity_derate
         if velocity.abs() >= self.max_velocity && velocity * q >= 0.0 {
@@ -337,28 +340,33 @@ impl CurrentLimits {
             let cap = (fraction * self.max_current_a).max(0.0);
             if q.abs() > cap {
                 q = q.signum() * cap;
-                code = if fraction < 1.0 { codes::LIMIT_MAX_VELOCITY } else { codes::LIMIT_MAX_CURRENT };
+                q_code = if fraction < 1.0 { codes::LIMIT_MAX_VELOCITY } else { codes::LIMIT_MAX_CURRENT };
             }
         }
-        // the current limit, derated for temperature, on both axes (the q axis' code first)
+        // the current limit, derated for temperature, on both axes
         let cap = self.temperature_limit_a;
         let mut d = d_a;
-        let (q_code, d_code) = (q.abs() > cap, d.abs() > cap);
+        if q.abs() > cap {
+            q_code = self.temperature_code;
+        }
+        let d_code = if d.abs() > cap { self.temperature_code } else { 0 };
         q = q.clamp(-cap, cap);
         d = d.clamp(-cap, cap);
-        if q_code || d_code {
-            code = self.temperature_code;
-        }
-        // the power (winding losses and the mechanical power): at the limit or over it,
-        // both currents scaled by limit / power, as the firmware scales them
-        let power = (q * q + d * d) * p.winding_ohm + q * p.torque_per_amp * velocity * std::f64::consts::TAU;
-        if power.abs() >= self.max_power_w {
+        let mut chain = if q_code != 0 { q_code } else { d_code };
+        // the power, 1.5·(v_d·i_d + v_q·i_q) in moteus' dq frame (the winding's loss
+        // and the mechanical power): at the limit or over it, both currents scaled by
+        // limit / power, as the firmware scales them; a limit of 0 allows none
+        let power = 1.5 * (q * q + d * d) * p.winding_ohm + q * p.torque_per_amp * velocity * std::f64::consts::TAU;
+        if self.max_power_w <= 0.0 {
+            (q, d, chain) = (0.0, 0.0, codes::LIMIT_MAX_POWER);
+        } else if power.abs() >= self.max_power_w {
             let scale = self.max_power_w / power.abs();
             q *= scale;
             d *= scale;
-            code = codes::LIMIT_MAX_POWER;
+            chain = codes::LIMIT_MAX_POWER;
         }
-        (q, d, code)
+        // (a code from the current loop over the mode's, 102)
+        (q, d, if chain != 0 { chain } else { code })
     }
 }
 
@@ -395,6 +403,7 @@ impl SimServo {
             last_command_ns: None,
             torque_nm: 0.0,
             temperature_c: params.ambient_c,
+            entered_ns: 0,
             bounds: None,
             violations: 0,
             first_violation: None,
@@ -538,7 +547,7 @@ impl SimServo {
     /// Enters `mode` from another active mode or at the end of enabling: position
     /// control checks its limits and takes its setpoint from the output, as the
     /// firmware clears the position loop on a mode change.
-    fn enter(&mut self, mode: Mode) {
+    fn enter(&mut self, mode: Mode, now_ns: u64) {
         if matches!(mode, Mode::Position | Mode::StayWithin)
             && let Some(code) = self.position_entry_fault()
         {
@@ -547,6 +556,7 @@ impl SimServo {
             return;
         }
         if self.registers.telemetry.mode != mode {
+            self.entered_ns = now_ns;
             self.setpoint_pos = self.registers.telemetry.position as f64;
             self.setpoint_vel = 0.0;
             self.integral = 0.0;
@@ -600,7 +610,7 @@ impl SimServo {
                     self.registers.telemetry.mode = Mode::Enabling;
                 } else if current != Mode::Timeout {
                     // (only a stop leaves a timeout)
-                    self.enter(mode);
+                    self.enter(mode, now_ns);
                 }
             }
             _ => {}
@@ -706,7 +716,7 @@ impl SimServo {
             if el >= 3_000_000 {
                 self.entering = None;
                 self.registers.telemetry.position = pos as f32;
-                self.enter(mode);
+                self.enter(mode, now_ns);
             }
         }
         let t = &mut self.registers.telemetry;
@@ -916,7 +926,9 @@ impl SimServo {
             // electrical angle (`motor.poles`)
             Mode::VoltageDq => Drive::Voltage { d_v: finite_or_zero(c.d_voltage), q_v: finite_or_zero(c.q_voltage) },
             Mode::VoltageFoc => {
-                let since_s = now_ns.saturating_sub(self.last_command_ns.unwrap_or(now_ns)) as f64 * 1e-9;
+                // (the angle turns from the command, or from the mode's start after enabling)
+                let from = self.last_command_ns.unwrap_or(now_ns).max(self.entered_ns);
+                let since_s = now_ns.saturating_sub(from) as f64 * 1e-9;
                 let theta = std::f64::consts::PI * (finite_or_zero(c.foc_theta) + finite_or_zero(c.foc_theta_rate) * since_s);
                 let v = finite_or_zero(c.foc_voltage);
                 self.park(v * theta.cos(), v * theta.sin(), true_pos_rev)
@@ -942,7 +954,9 @@ impl SimServo {
         let ratio = or_default(self.registers.settings.rotor_to_output_ratio, 1.0 / 19.0);
         let poles = or_default(self.registers.settings.motor_poles, 14.0).max(2.0);
         let rotor_rev = if ratio != 0.0 { true_pos_rev / ratio } else { 0.0 };
-        let theta_e = (rotor_rev * 0.5 * poles).rem_euclid(1.0) * std::f64::consts::TAU;
+        let turns = rotor_rev * 0.5 * poles;
+        // (a hostile `motor.poles` or ratio: no angle rather than a NaN one)
+        let theta_e = if turns.is_finite() { turns.rem_euclid(1.0) * std::f64::consts::TAU } else { 0.0 };
         let (sn, cs) = theta_e.sin_cos();
         Drive::Voltage { d_v: alpha * cs + beta * sn, q_v: -alpha * sn + beta * cs }
     }
@@ -994,8 +1008,10 @@ impl SimServo {
                 (torque, torque / p.torque_per_amp, d_a)
             }
         };
-        // electrical and thermal
-        let power = (q_a * q_a + d_a * d_a) * p.winding_ohm;
+        // never a non-finite torque to the plant (a hostile gain, say): none, and no heat
+        let (torque, q_a, d_a) = if torque.is_finite() && q_a.is_finite() && d_a.is_finite() { (torque, q_a, d_a) } else { (0.0, 0.0, 0.0) };
+        // electrical and thermal: the winding's loss, 1.5·R·i² in the dq frame
+        let power = 1.5 * (q_a * q_a + d_a * d_a) * p.winding_ohm;
         let v = supply - q_a.abs() * p.supply_ohm * 0.1;
         let ss = p.ambient_c + power * p.thermal_c_per_w;
         self.temperature_c += (ss - self.temperature_c) * (dt / p.thermal_tau_s).min(1.0);
@@ -1156,7 +1172,14 @@ mod tests {
     fn a_command_superseded_before_the_physics_reaches_it_still_feeds_the_watchdog() {
         let mut s = SimServo::new(11, ActuatorParams::default());
         let hold = frame(ServoCommand::Position(PositionTarget { position_rad: Some(0.0), ..Default::default() }));
-        for k in 0..200u64 {
+        // in position mode first (a command, and 5 ms of steps)
+        s.step(0, 0.00125, 0.0, 0.0);
+        s.on_frame(&hold, 1);
+        for k in 1..=4 {
+            s.step(k * 1_250_000, 0.00125, 0.0, 0.0);
+        }
+        assert_eq!(s.registers.telemetry.mode, Mode::Position);
+        for k in 2..200u64 {
             // (the bus runs ahead of the physics, as in lockstep: the frame, then the period's steps)
             s.on_frame(&hold, k * 2_500_000 + 1_500_000);
             s.step(k * 2_500_000, 0.00125, 0.0, 0.0);
@@ -1451,6 +1474,15 @@ mod tests {
         assert!((q + 4.0).abs() < 1e-9 && c == 0, "{q} {c}");
         let (q, c) = at(0.09, 4.0);
         assert!((q - 4.0).abs() < 1e-9 && c == 0, "{q} {c}");
+        // a d current over servo.max_current_A clamps with 99, but q's 103 is the code reported
+        let mut cfg2 = cfg.to_vec();
+        cfg2.push(("servo.max_current_A", 5.0));
+        let mut s = in_mode(Mode::Current, &[(0x01c, 4.0), (0x01d, 8.0)], 0.11, &cfg2, ActuatorParams::default());
+        s.step(5_000_000, 0.001, 0.11, 0.0);
+        assert_eq!((s.registers.telemetry.d_current, s.registers.telemetry.fault), (5.0, codes::LIMIT_POSITION_BOUNDS));
+        let mut s = in_mode(Mode::Current, &[(0x01c, 4.0), (0x01d, 8.0)], 0.05, &cfg2, ActuatorParams::default());
+        s.step(5_000_000, 0.001, 0.05, 0.0);
+        assert_eq!((s.registers.telemetry.d_current, s.registers.telemetry.fault), (5.0, codes::LIMIT_MAX_CURRENT));
     }
 
     /// limit_q_velocity in every current-controlled mode, not position mode only:
@@ -1514,14 +1546,42 @@ mod tests {
         assert_eq!(max_power_w(22.2, 1000.0, false), 900.0);
         assert_eq!(max_power_w(22.2, 1000.0, true), 1000.0);
         let cfg = [("servo.max_power_W", 50.0)];
-        // stalled, 10 A is 10 W in the winding: within
+        // stalled, 10 A is 15 W in the winding (1.5·R·i²): within
         let mut s = in_mode(Mode::Current, &[(0x01c, 10.0)], 0.0, &cfg, ActuatorParams::default());
         s.step(5_000_000, 0.001, 0.0, 0.0);
         assert!((s.torque_nm / KT - 10.0).abs() < 1e-9 && s.registers.telemetry.fault == 0);
-        // at 1 rev/s the same current is 10 W + 107 W of work: scaled to 50 W's share
+        // at 1 rev/s the same current is 15 W + 107 W of work: scaled to 50 W's share
         s.step(6_000_000, 0.001, 0.0, 1.0);
-        let power = 10.0 + 10.0 * KT * std::f64::consts::TAU;
+        let power = 15.0 + 10.0 * KT * std::f64::consts::TAU;
         assert!((s.torque_nm / KT - 10.0 * 50.0 / power).abs() < 1e-6 && s.registers.telemetry.fault == codes::LIMIT_MAX_POWER, "{} {}", s.torque_nm / KT, s.registers.telemetry.fault);
+        // a limit of 0 (or below) allows no current, and never a NaN
+        for w in [0.0, -5.0] {
+            let mut s = in_mode(Mode::Current, &[(0x01c, 10.0)], 0.0, &[("servo.max_power_W", w)], ActuatorParams::default());
+            s.step(5_000_000, 0.001, 0.0, 0.0);
+            assert_eq!((s.torque_nm, s.registers.telemetry.fault), (0.0, codes::LIMIT_MAX_POWER));
+            // and a zero current too
+            let mut s = in_mode(Mode::Current, &[], 0.0, &[("servo.max_power_W", w)], ActuatorParams::default());
+            s.step(5_000_000, 0.001, 0.0, 0.0);
+            assert_eq!(s.torque_nm, 0.0);
+            assert!(s.registers.telemetry.temperature.is_finite());
+        }
+    }
+
+    /// Hostile configuration never makes a non-finite torque: an infinite pole
+    /// count (no electrical angle), an infinite gain (no torque).
+    #[test]
+    fn hostile_settings_never_drive_a_non_finite_torque() {
+        let foc = [(0x018, 0.5), (0x019, 1.0)];
+        for (mode, regs, cfg) in [
+            (Mode::VoltageFoc, &foc[..], ("motor.poles", f64::INFINITY)),
+            (Mode::Pwm, &[(0x010, 0.6)][..], ("motor_position.rotor_to_output_ratio", 1e-320)),
+            (Mode::Position, &[(0x020, 0.0)][..], ("servo.pid_position.kp", f64::INFINITY)),
+        ] {
+            let mut s = in_mode(mode, regs, 0.0, &[cfg], ActuatorParams::default());
+            s.step(5_000_000, 0.001, 0.0, 0.0);
+            s.step(6_000_000, 0.001, 0.01, 0.0);
+            assert!(s.torque_nm.is_finite() && s.registers.telemetry.temperature.is_finite(), "{mode:?} {cfg:?}: {}", s.torque_nm);
+        }
     }
 
     /// The voltage modes drive the winding against the back-EMF, without the

@@ -97,9 +97,11 @@ impl Sim {
         self.last_imu = Some(self.imu.sample(st.chassis_attitude, st.chassis_angvel, st.chassis_linvel, self.world.gravity, dt));
     }
 
-    /// Steps the physics until `t` (ns).
+    /// Steps the physics until `t` (ns): every step that ends by `t`, up to half a
+    /// step late (a step rounded to whole ns may end a ns or two after a period it
+    /// divides; it still belongs to that period).
     pub fn run_until(&mut self, t: Nanos) {
-        while self.now_ns + self.dt_ns <= t {
+        while self.now_ns + self.dt_ns.div_ceil(2) <= t {
             self.step();
         }
     }
