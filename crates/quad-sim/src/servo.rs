@@ -871,7 +871,20 @@ impl SimServo {
                 let damp = -kd * kds * vel_rev_s;
                 let hold = match (t.mode, timeout_mode) {
                     (Mode::Timeout, 0) => None,
-                    (Mode::Timeout, 10) => Some(kp * (self.setpoint_pos - pos) + damp),
+                    // decelerate and hold (ISR_DoPositionTimeout): position control to
+                    // velocity 0 at servo.default_accel_limit, the gains unscaled, the
+                    // command's default maximum torque (100 N·m), not the timeout's cap
+                    (Mode::Timeout, 10) => {
+                        let a = st.default_accel_limit;
+                        let max_dv = if a.is_finite() && a >= 0.0 { a * dt } else { f64::INFINITY };
+                        self.setpoint_vel -= self.setpoint_vel.clamp(-max_dv, max_dv);
+                        self.setpoint_pos += self.setpoint_vel * dt;
+                        let e = self.setpoint_pos - pos;
+                        integrate(&mut self.integral, ki * e * dt, ilimit, 1.0);
+                        let tau = kp * e + kd * (self.setpoint_vel - vel_rev_s) + self.integral;
+                        let tau = limit_to_max_torque(tau, 100.0, p.peak_torque_nm, &mut fault_code);
+                        return self.finish(Drive::Current { q_a: tau / p.torque_per_amp, d_a: 0.0 }, fault_code, dt, pos, vel_rev_s, supply, &limits);
+                    }
                     // (the windings shorted: no current control)
                     (Mode::Timeout, 15) => return self.finish(Drive::Voltage { d_v: 0.0, q_v: 0.0 }, fault_code, dt, pos, vel_rev_s, supply, &limits),
                     _ => Some(damp),
@@ -1635,6 +1648,40 @@ mod tests {
         let mut s = in_mode(Mode::MeasureInd, &[(0x01a, 0.5)], 0.0, &[], p);
         s.step(5_000_000, 0.001, 0.0, 0.0);
         assert!(s.torque_nm.abs() < 1e-9 && (s.registers.telemetry.d_current - 5.0).abs() < 1e-5);
+    }
+
+    /// servo.timeout_mode 10 (ISR_DoPositionTimeout): the setpoint decelerates to
+    /// zero velocity at servo.default_accel_limit and holds where it stops, with
+    /// the gains unscaled and no timeout torque cap.
+    #[test]
+    fn a_timeout_into_position_decelerates_and_holds() {
+        let cfg = [("servo.timeout_mode", 10.0), ("servo.default_accel_limit", 2.0), ("servo.default_velocity_limit", f64::NAN)];
+        // a velocity command, 1 rev/s, no position; 0.05 s watchdog
+        let t = PositionTarget { position_rad: Some(f64::NAN), velocity_rad_s: Some(std::f64::consts::TAU), watchdog_timeout_s: Some(0.05), kd_scale: Some(0.0), ..Default::default() };
+        let mut s = commanded(t, 0.0, 5, &cfg);
+        // the setpoint speeding up towards 1 rev/s at the accel limit
+        for k in 6..=50 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        assert_eq!(s.registers.telemetry.mode, Mode::Position);
+        let (v0, x0) = (s.setpoint_vel, s.setpoint_pos);
+        assert!(v0 > 0.05, "{v0}");
+        // the watchdog fires 50 ms after the command (at 1 ns): then 2 rev/s² down to 0
+        for k in 51..=60 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        assert_eq!(s.registers.telemetry.mode, Mode::Timeout);
+        // (ten steps, give or take the one the watchdog fired in)
+        assert!((s.setpoint_vel - (v0 - 2.0 * 0.01)).abs() < 0.0021, "{} from {v0}", s.setpoint_vel);
+        for k in 61..=1000 {
+            s.step(k * 1_000_000, 0.001, 0.0, 0.0);
+        }
+        // stopped where v0²/2a takes it, and held there: the unscaled kd acts (the command's kd_scale was 0)
+        assert_eq!(s.setpoint_vel, 0.0);
+        assert!((s.setpoint_pos - (x0 + v0 * v0 / 4.0)).abs() < 0.01, "{} {x0} {v0}", s.setpoint_pos);
+        s.step(1_001_000_000, 0.001, 0.0, 0.5);
+        let tau = 150.0 * s.setpoint_pos - 10.0 * 0.5;
+        assert!((s.torque_nm - tau.clamp(-32.3, 32.3)).abs() < 1e-6, "{} {tau}", s.torque_nm);
     }
 
     /// A timeout into brake (servo.timeout_mode 15) shorts the windings: no current
