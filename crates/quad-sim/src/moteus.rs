@@ -191,7 +191,7 @@ impl EmulatedServo {
         // voltage FOC, which take no angle; brake shorts the windings, as a timeout
         // into stop or brake)
         let voltage_applied = matches!(self.telemetry.mode, Mode::VoltageDq | Mode::Current | Mode::Position | Mode::ZeroVelocity | Mode::StayWithin | Mode::MeasureInd)
-            || (self.telemetry.mode == Mode::Timeout && !matches!(self.settings.timeout_mode as i32, 0 | 15));
+            || (self.telemetry.mode == Mode::Timeout && !matches!(if self.settings.timeout_mode.is_nan() { 12 } else { self.settings.timeout_mode as i32 }, 0 | 15));
         if voltage_applied {
             (self.telemetry.mode, self.telemetry.fault) = (Mode::Fault, 41);
         }

@@ -121,7 +121,8 @@ impl Default for ActuatorParams {
             // ~0.09 N·m/A at the motor × 19
             torque_per_amp: 0.09 * 19.0,
             winding_ohm: 0.1,
-            thermal_c_per_w: 1.5,
+            // (1.0 °C/W of the winding's 1.5·R·i²: 1.5 °C/W of R·i², the estimate before)
+            thermal_c_per_w: 1.0,
             thermal_tau_s: 120.0,
             ambient_c: 25.0,
             min_voltage: 4.0,
@@ -274,6 +275,22 @@ fn integrate(integral: &mut f64, increment: f64, ilimit: f64, ilimit_scale: f32)
 /// A configuration value, or `default` when it is unset (NaN).
 fn or_default(v: f64, default: f64) -> f64 {
     if v.is_nan() { default } else { v }
+}
+
+/// The setpoint saturated at `servopos.position_min/max` (bldc_servo_position.h):
+/// true when it was (its velocity is then 0).
+fn saturate_setpoint(pos: &mut f64, vel: &mut f64, min: f64, max: f64) -> bool {
+    let hit = (min.is_finite() && *pos < min) || (max.is_finite() && *pos > max);
+    if min.is_finite() && *pos < min {
+        *pos = min;
+    }
+    if max.is_finite() && *pos > max {
+        *pos = max;
+    }
+    if hit {
+        *vel = 0.0;
+    }
+    hit
 }
 
 /// Whether the bridge drives the motor in `mode` (the modes a command enters, and
@@ -832,15 +849,7 @@ impl SimServo {
                 }
                 // the setpoint saturates at servopos.position_min/max, and a stop position
                 // holds it once it would move on past (bldc_servo_position.h): velocity 0 there
-                let mut hit_limit = false;
-                if servo_min.is_finite() && self.setpoint_pos < servo_min {
-                    self.setpoint_pos = servo_min;
-                    hit_limit = true;
-                }
-                if servo_max.is_finite() && self.setpoint_pos > servo_max {
-                    self.setpoint_pos = servo_max;
-                    hit_limit = true;
-                }
+                let mut hit_limit = saturate_setpoint(&mut self.setpoint_pos, &mut self.setpoint_vel, servo_min, servo_max);
                 if let Some(sp) = stop
                     && (self.setpoint_pos - sp).signum() * self.setpoint_vel > 0.0
                     && self.setpoint_pos != sp
@@ -879,6 +888,7 @@ impl SimServo {
                         let max_dv = if a.is_finite() && a >= 0.0 { a * dt } else { f64::INFINITY };
                         self.setpoint_vel -= self.setpoint_vel.clamp(-max_dv, max_dv);
                         self.setpoint_pos += self.setpoint_vel * dt;
+                        saturate_setpoint(&mut self.setpoint_pos, &mut self.setpoint_vel, servo_min, servo_max);
                         let e = self.setpoint_pos - pos;
                         integrate(&mut self.integral, ki * e * dt, ilimit, 1.0);
                         let tau = kp * e + kd * (self.setpoint_vel - vel_rev_s) + self.integral;
@@ -915,6 +925,10 @@ impl SimServo {
                     None
                 };
                 let ff = if c.feedforward_torque.is_finite() { c.feedforward_torque as f64 } else { 0.0 };
+                // (the control position is where the output is, or the bound it is held to:
+                // a timeout into position holds there, not where the mode began)
+                self.setpoint_pos = goal.unwrap_or(pos);
+                self.setpoint_vel = 0.0;
                 let mut tau = match goal {
                     Some(g) => {
                         let kps = if c.kp_scale.is_finite() { c.kp_scale as f64 } else { 1.0 };
@@ -1594,6 +1608,25 @@ mod tests {
             s.step(5_000_000, 0.001, 0.0, 0.0);
             s.step(6_000_000, 0.001, 0.01, 0.0);
             assert!(s.torque_nm.is_finite() && s.registers.telemetry.temperature.is_finite(), "{mode:?} {cfg:?}: {}", s.torque_nm);
+            if mode == Mode::VoltageFoc {
+                // (no angle: the vector at π/2 is all q, 10 A; not the plant's last-resort zero)
+                assert!((s.registers.telemetry.q_current - 10.0).abs() < 1e-4, "{}", s.registers.telemetry.q_current);
+            }
+        }
+        // the current loop at a power limit of 0, any current: none, finite
+        let lim = CurrentLimits {
+            position_min: f64::NAN,
+            position_max: f64::NAN,
+            position_derate: 0.02,
+            max_velocity: 10.0,
+            velocity_derate: 2.0,
+            max_current_a: 100.0,
+            temperature_limit_a: 100.0,
+            temperature_code: codes::LIMIT_MAX_CURRENT,
+            max_power_w: 0.0,
+        };
+        for (q, d, v) in [(0.0, 0.0, 0.0), (5.0, 1.0, 0.5), (-5.0, 0.0, -1.0)] {
+            assert_eq!(lim.apply(q, d, 0, 0.0, v, &ActuatorParams::default()), (0.0, 0.0, codes::LIMIT_MAX_POWER));
         }
     }
 
@@ -1678,10 +1711,14 @@ mod tests {
         }
         // stopped where v0²/2a takes it, and held there: the unscaled kd acts (the command's kd_scale was 0)
         assert_eq!(s.setpoint_vel, 0.0);
-        assert!((s.setpoint_pos - (x0 + v0 * v0 / 4.0)).abs() < 0.01, "{} {x0} {v0}", s.setpoint_pos);
+        assert!((s.setpoint_pos - (x0 + v0 * v0 / 4.0)).abs() < 2e-4 && s.setpoint_pos - x0 > 1e-3, "{} {x0} {v0}", s.setpoint_pos);
         s.step(1_001_000_000, 0.001, 0.0, 0.5);
         let tau = 150.0 * s.setpoint_pos - 10.0 * 0.5;
         assert!((s.torque_nm - tau.clamp(-32.3, 32.3)).abs() < 1e-6, "{} {tau}", s.torque_nm);
+        // pushed 0.1 rev off: 15 N·m back, past the timeout's 5 N·m cap, and no 102
+        s.step(1_002_000_000, 0.001, -0.1, 0.0);
+        let tau = 150.0 * (s.setpoint_pos + 0.1);
+        assert!((s.torque_nm - tau).abs() < 1e-3 && tau > 10.0 && s.registers.telemetry.fault == 0, "{} {tau} {}", s.torque_nm, s.registers.telemetry.fault);
     }
 
     /// A timeout into brake (servo.timeout_mode 15) shorts the windings: no current

@@ -97,11 +97,11 @@ impl Sim {
         self.last_imu = Some(self.imu.sample(st.chassis_attitude, st.chassis_angvel, st.chassis_linvel, self.world.gravity, dt));
     }
 
-    /// Steps the physics until `t` (ns): every step that ends by `t`, up to half a
-    /// step late (a step rounded to whole ns may end a ns or two after a period it
-    /// divides; it still belongs to that period).
+    /// Steps the physics until `t` (ns): every step that ends by `t` (the physics
+    /// never runs ahead of the bus; a period the step does not divide in whole ns
+    /// sees one step fewer now and then).
     pub fn run_until(&mut self, t: Nanos) {
-        while self.now_ns + self.dt_ns.div_ceil(2) <= t {
+        while self.now_ns + self.dt_ns <= t {
             self.step();
         }
     }
