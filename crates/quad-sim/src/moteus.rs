@@ -191,7 +191,7 @@ impl EmulatedServo {
         // voltage FOC, which take no angle; brake shorts the windings, as a timeout
         // into stop or brake)
         let voltage_applied = matches!(self.telemetry.mode, Mode::VoltageDq | Mode::Current | Mode::Position | Mode::ZeroVelocity | Mode::StayWithin | Mode::MeasureInd)
-            || (self.telemetry.mode == Mode::Timeout && !matches!(if self.settings.timeout_mode.is_nan() { 12 } else { self.settings.timeout_mode as i32 }, 0 | 15));
+            || (self.telemetry.mode == Mode::Timeout && !matches!(self.settings.timeout_action(), 0 | 15));
         if voltage_applied {
             (self.telemetry.mode, self.telemetry.fault) = (Mode::Fault, 41);
         }
@@ -626,6 +626,11 @@ pub struct Settings {
 }
 
 impl Settings {
+    /// What a timeout does, `servo.timeout_mode` (unset or nan: 12, zero velocity).
+    pub fn timeout_action(&self) -> i32 {
+        if self.timeout_mode.is_nan() { 12 } else { self.timeout_mode as i32 }
+    }
+
     fn from_config(c: &BTreeMap<String, f64>) -> Self {
         let g = |k: &str| c.get(k).copied().unwrap_or(f64::NAN);
         Settings {

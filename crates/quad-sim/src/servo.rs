@@ -280,15 +280,11 @@ fn or_default(v: f64, default: f64) -> f64 {
 /// The setpoint saturated at `servopos.position_min/max` (bldc_servo_position.h):
 /// true when it was (its velocity is then 0).
 fn saturate_setpoint(pos: &mut f64, vel: &mut f64, min: f64, max: f64) -> bool {
-    let hit = (min.is_finite() && *pos < min) || (max.is_finite() && *pos > max);
-    if min.is_finite() && *pos < min {
-        *pos = min;
-    }
-    if max.is_finite() && *pos > max {
-        *pos = max;
-    }
+    let bound = |b: f64, none: f64| if b.is_finite() { b } else { none };
+    let held = pos.max(bound(min, f64::NEG_INFINITY)).min(bound(max, f64::INFINITY));
+    let hit = held != *pos;
     if hit {
-        *vel = 0.0;
+        (*pos, *vel) = (held, 0.0);
     }
     hit
 }
@@ -703,7 +699,7 @@ impl SimServo {
         };
         // what a timeout does and how hard: servo.timeout_mode (12 zero velocity, 0 stop,
         // 10 hold position, 15 brake) and servo.timeout_max_torque_Nm (default 5 N·m)
-        let timeout_mode = or_default(self.registers.settings.timeout_mode, 12.0) as i32;
+        let timeout_mode = self.registers.settings.timeout_action();
         let timeout_max = or_default(self.registers.settings.timeout_max_torque_nm, 5.0).max(0.0);
         let max_velocity = or_default(self.registers.settings.max_velocity, 10.0).max(0.0);
         let (servo_min, servo_max) = (self.registers.settings.position_min, self.registers.settings.position_max);
@@ -878,8 +874,8 @@ impl SimServo {
             Mode::ZeroVelocity | Mode::Timeout => {
                 let kds = if c.kd_scale.is_finite() { c.kd_scale as f64 } else { 1.0 };
                 let damp = -kd * kds * vel_rev_s;
-                let hold = match (t.mode, timeout_mode) {
-                    (Mode::Timeout, 0) => None,
+                match (t.mode, timeout_mode) {
+                    (Mode::Timeout, 0) => Drive::Off,
                     // decelerate and hold (ISR_DoPositionTimeout): position control to
                     // velocity 0 at servo.default_accel_limit, the gains unscaled, the
                     // command's default maximum torque (100 N·m), not the timeout's cap
@@ -893,23 +889,17 @@ impl SimServo {
                         integrate(&mut self.integral, ki * e * dt, ilimit, 1.0);
                         let tau = kp * e + kd * (self.setpoint_vel - vel_rev_s) + self.integral;
                         let tau = limit_to_max_torque(tau, 100.0, p.peak_torque_nm, &mut fault_code);
-                        return self.finish(Drive::Current { q_a: tau / p.torque_per_amp, d_a: 0.0 }, fault_code, dt, pos, vel_rev_s, supply, &limits);
-                    }
-                    // (the windings shorted: no current control)
-                    (Mode::Timeout, 15) => return self.finish(Drive::Voltage { d_v: 0.0, q_v: 0.0 }, fault_code, dt, pos, vel_rev_s, supply, &limits),
-                    _ => Some(damp),
-                };
-                match hold {
-                    None => Drive::Off,
-                    Some(tau) => {
-                        let cap = timeout_max.min(p.peak_torque_nm);
-                        let tau = if tau.abs() > cap {
-                            fault_code = codes::LIMIT_MAX_TORQUE;
-                            tau.signum() * cap
-                        } else {
-                            tau
-                        };
                         Drive::Current { q_a: tau / p.torque_per_amp, d_a: 0.0 }
+                    }
+                    // brake: the windings shorted, no current control
+                    (Mode::Timeout, 15) => Drive::Voltage { d_v: 0.0, q_v: 0.0 },
+                    // the damping, capped at servo.timeout_max_torque_Nm (code 102 when it binds)
+                    _ => {
+                        let cap = timeout_max.min(p.peak_torque_nm);
+                        if damp.abs() > cap {
+                            fault_code = codes::LIMIT_MAX_TORQUE;
+                        }
+                        Drive::Current { q_a: damp.clamp(-cap, cap) / p.torque_per_amp, d_a: 0.0 }
                     }
                 }
             }
@@ -993,27 +983,12 @@ impl SimServo {
     #[allow(clippy::too_many_arguments)]
     fn finish(&mut self, drive: Drive, mut fault_code: i8, dt: f64, pos: f64, vel_rev_s: f64, supply: f64, limits: &CurrentLimits) {
         let p = self.params;
-        let v_nl = p.no_load_speed_rev_s(supply);
-        let (torque, q_a, d_a) = match drive {
-            Drive::Off => (0.0, 0.0, 0.0),
+        let (q_a, d_a, current_loop) = match drive {
+            Drive::Off => (0.0, 0.0, false),
             Drive::Current { q_a, d_a } => {
                 let (q_a, d_a, code) = limits.apply(q_a, d_a, fault_code, pos, vel_rev_s, &p);
                 fault_code = code;
-                let torque = (q_a * p.torque_per_amp).clamp(-p.peak_torque_nm, p.peak_torque_nm);
-                // ... then the supply voltage (limit_to_max_voltage), code 98: the motor's
-                // torque–speed envelope, back-EMF leaving no voltage to drive current at the
-                // no-load speed, so torque that speeds the output up falls linearly to zero
-                // there (braking torque is not limited); see `no_load_speed_rev_s`
-                let torque = if torque * vel_rev_s > 0.0 {
-                    let cap = p.peak_torque_nm * (1.0 - vel_rev_s.abs() / v_nl).max(0.0);
-                    if torque.abs() > cap {
-                        fault_code = codes::LIMIT_MAX_VOLTAGE;
-                    }
-                    torque.clamp(-cap, cap)
-                } else {
-                    torque
-                };
-                (torque, torque / p.torque_per_amp, d_a)
+                (q_a, d_a, true)
             }
             Drive::Voltage { d_v, q_v } => {
                 // the bridge reaches V_bus/√3; the winding's current is what the voltage
@@ -1024,17 +999,23 @@ impl SimServo {
                 if len > reach {
                     (d_v, q_v) = (d_v * reach / len, q_v * reach / len);
                 }
-                let q_a = (q_v - p.bemf_v_per_rev_s() * vel_rev_s) / p.winding_ohm;
-                let d_a = d_v / p.winding_ohm;
-                // the actuator's own torque–speed envelope and peak, whatever drives it
-                let mut torque = (q_a * p.torque_per_amp).clamp(-p.peak_torque_nm, p.peak_torque_nm);
-                if torque * vel_rev_s > 0.0 {
-                    let cap = p.peak_torque_nm * (1.0 - vel_rev_s.abs() / v_nl).max(0.0);
-                    torque = torque.clamp(-cap, cap);
-                }
-                (torque, torque / p.torque_per_amp, d_a)
+                ((q_v - p.bemf_v_per_rev_s() * vel_rev_s) / p.winding_ohm, d_v / p.winding_ohm, false)
             }
         };
+        // the actuator's peak, then its torque–speed envelope, whatever drives it:
+        // back-EMF leaving no voltage to drive current at the no-load speed, torque that
+        // speeds the output up falls linearly to zero there (braking torque is not
+        // limited; see `no_load_speed_rev_s`). In the current loop it is the last limit,
+        // the supply voltage's (limit_to_max_voltage), code 98.
+        let mut torque = (q_a * p.torque_per_amp).clamp(-p.peak_torque_nm, p.peak_torque_nm);
+        if torque * vel_rev_s > 0.0 {
+            let cap = p.peak_torque_nm * (1.0 - vel_rev_s.abs() / p.no_load_speed_rev_s(supply)).max(0.0);
+            if torque.abs() > cap && current_loop {
+                fault_code = codes::LIMIT_MAX_VOLTAGE;
+            }
+            torque = torque.clamp(-cap, cap);
+        }
+        let q_a = torque / p.torque_per_amp;
         // never a non-finite torque to the plant (a hostile gain, say): none, and no heat
         let (torque, q_a, d_a) = if torque.is_finite() && q_a.is_finite() && d_a.is_finite() { (torque, q_a, d_a) } else { (0.0, 0.0, 0.0) };
         // electrical and thermal: the winding's loss, 1.5·R·i² in the dq frame
