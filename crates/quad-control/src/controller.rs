@@ -49,6 +49,12 @@ const SIT_SETTLE_S: f64 = 0.4;
 const FRICTION_FOR_SHARING: f64 = 0.6;
 /// The sit-down's foot-space part ends this far above the resting height, m.
 const SIT_JOINT_FINISH_M: f64 = 0.01;
+/// The sit-down's foot-space path keeps every joint this far inside its bounds, rad.
+const SIT_BOUND_MARGIN_RAD: f64 = 0.01;
+/// Where the feet stand too close for the lowest sit height, it is raised by this much at a time, m.
+const SIT_RAISE_STEP_M: f64 = 0.002;
+/// Points checked along the sit-down's foot-space path.
+const SIT_PATH_SAMPLES: usize = 16;
 /// Plans start this far inside a joint's bounds when the robot rests against them, rad.
 const BOUND_INSET_RAD: f64 = 2e-3;
 /// Limit codes moteus reports while limiting (not faults): 96–104.
@@ -102,6 +108,13 @@ struct RecoveryStep {
     to: Vector3<f64>,
     elapsed: f64,
     duration: f64,
+}
+
+/// What a walk's stop ends in: standing, or (a `sit` while walking) the sit-down.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum AfterWalk {
+    Stand,
+    Sit,
 }
 
 /// The inner state of the current state.
@@ -188,6 +201,10 @@ pub struct Controller {
     homed: bool,
     /// Stand up once homing is done.
     stand_after_homing: bool,
+    /// Stand up again once the sit-down has reached the rest (a `stand` during its last settling).
+    stand_after_sit: bool,
+    /// What a walk's stop ends in.
+    after_walk: AfterWalk,
     cycle: u64,
     last_time: Option<Nanos>,
     last_seq: u32,
@@ -304,6 +321,8 @@ impl Controller {
             phase: Phase::None,
             homed: false,
             stand_after_homing: false,
+            stand_after_sit: false,
+            after_walk: AfterWalk::Stand,
             cycle: 0,
             last_time: None,
             last_seq: 0,
@@ -563,6 +582,8 @@ impl Controller {
         self.phase = Phase::ControlledStop { since: t };
         self.diag_waiting = None;
         self.stand_after_homing = false;
+        self.stand_after_sit = false;
+        self.after_walk = AfterWalk::Stand;
     }
 
     /// Which servos were under command when a fault or an e-stop came: only
@@ -584,6 +605,8 @@ impl Controller {
                 self.phase = Phase::Damping;
                 self.diag_waiting = None;
                 self.stand_after_homing = false;
+                self.stand_after_sit = false;
+                self.after_walk = AfterWalk::Stand;
                 Ok(())
             }
             (Request::Clear, State::Fault | State::Estop) => {
@@ -612,7 +635,27 @@ impl Controller {
                 self.start_stand_up(t);
                 Ok(())
             }
-            (Request::Stand, State::StandingUp | State::Standing | State::Walking) => Ok(()),
+            (Request::Stand, State::StandingUp | State::Standing) => Ok(()),
+            (Request::Stand, State::Walking) => {
+                // (a sit asked for after the stop is withdrawn: it stands)
+                self.after_walk = AfterWalk::Stand;
+                Ok(())
+            }
+            (Request::Stand, State::SittingDown) => {
+                match self.phase {
+                    // still on its feet: it rises again from where it is
+                    Phase::FootMove { .. } => {
+                        let from = self.posture;
+                        let to = Pose { xyz: [from.xyz[0], from.xyz[1], self.footprint_mean_z() + self.p.stand.height_m], rpy: [0.0; 3] };
+                        self.height_correction_m = 0.0;
+                        self.state = State::StandingUp;
+                        self.phase = Phase::FootMove { t0: t, duration: self.p.stand.stand_up_s, from, to, stage: 0 };
+                    }
+                    // settling into the resting pose: the stand-up follows from the rest
+                    _ => self.stand_after_sit = true,
+                }
+                Ok(())
+            }
             (Request::Home, State::Idle) => {
                 // homed or not: a home asked for is done again (a servo swapped while idle)
                 self.state = State::Homing;
@@ -627,12 +670,24 @@ impl Controller {
             }
             (Request::Home, State::Folded) => Ok(()),
             (Request::Sit, State::Standing) => {
-                self.land_recovery_step();
-                self.state = State::SittingDown;
-                // back down to the attitude it rose from: on a slope, parallel to the ground
-                let from = self.commanded_pose();
-                let to = Pose { xyz: [from.xyz[0], from.xyz[1], self.rest_height() + SIT_JOINT_FINISH_M], rpy: self.rest_rpy };
-                self.phase = Phase::FootMove { t0: t, duration: self.p.stand.sit_down_s, from, to, stage: 0 };
+                self.start_sit_down(t);
+                Ok(())
+            }
+            // half-way up: back down from where it is
+            (Request::Sit, State::StandingUp) => {
+                self.start_sit_down(t);
+                Ok(())
+            }
+            // walking: the stop first (it brings the feet home), then the sit-down
+            (Request::Sit, State::Walking) => {
+                if let Some(g) = self.gait.as_mut() {
+                    g.stop();
+                }
+                self.after_walk = AfterWalk::Sit;
+                Ok(())
+            }
+            (Request::Sit, State::SittingDown) => {
+                self.stand_after_sit = false;
                 Ok(())
             }
             (Request::Sit, State::Folded | State::Homing) => {
@@ -676,6 +731,7 @@ impl Controller {
                         return Err(Refusal::OutOfBounds { what: names[k], value: velocity[k], lower: -m[k], upper: m[k] });
                     }
                 }
+                self.after_walk = AfterWalk::Stand;
                 match self.gait.as_mut() {
                     Some(g) if self.state == State::Walking => g.command(gait, velocity),
                     _ => {
@@ -699,6 +755,7 @@ impl Controller {
                 if let Some(g) = self.gait.as_mut() {
                     g.stop();
                 }
+                self.after_walk = AfterWalk::Stand;
                 Ok(())
             }
             (Request::Stop, State::Standing) => Ok(()),
@@ -734,7 +791,87 @@ impl Controller {
         self.rest_rpy = from.rpy;
         let to = Pose { xyz: [0.0, 0.0, self.p.stand.height_m], rpy: [0.0; 3] };
         self.posture = from;
+        self.height_correction_m = 0.0;
         self.phase = Phase::FootMove { t0: t, duration: self.p.stand.stand_up_s, from, to, stage: 0 };
+    }
+
+    /// The sit-down from standing (or from half-way up): the chassis lowered in
+    /// foot space over the feet where they stand, to [`Controller::sit_pose`].
+    fn start_sit_down(&mut self, t: Nanos) {
+        self.land_recovery_step();
+        self.stand_after_sit = false;
+        self.state = State::SittingDown;
+        let from = self.commanded_pose();
+        // (the lowering starts from the pose as commanded, its correction included)
+        self.height_correction_m = 0.0;
+        let to = self.sit_pose(&from);
+        self.phase = Phase::FootMove { t0: t, duration: self.p.stand.sit_down_s, from, to, stage: 0 };
+    }
+
+    /// The feet's mean height in the ground frame, m.
+    fn footprint_mean_z(&self) -> f64 {
+        self.footprint.iter().map(|f| f.z).sum::<f64>() / LEGS as f64
+    }
+
+    /// Where the sit-down's foot-space lowering ends. The feet stay where they
+    /// stand — after a walk, a recovery step or a posture change that is not
+    /// where the stand-up found them (a walk's stop brings them within
+    /// `stop_tolerance_m` of their neutral points, a step anywhere) — so the
+    /// chassis is placed over them as the resting pose has it over its feet
+    /// (least squares in x, y and heading), at the attitude it rose from, and
+    /// lowered only as far as every leg reaches, inside its bounds by
+    /// `SIT_BOUND_MARGIN_RAD`, over the whole path (at best
+    /// `SIT_JOINT_FINISH_M` above the rest). The joint-space settle covers the
+    /// rest: a straight line in joint space between two poses inside the bounds
+    /// stays inside them, and needs no reach.
+    fn sit_pose(&self, from: &Pose) -> Pose {
+        let level = rotation(&[self.rest_rpy[0], self.rest_rpy[1], 0.0]);
+        let rest: [Vector3<f64>; LEGS] = std::array::from_fn(|l| {
+            let leg = &self.body.model.legs[l];
+            level * (leg.shoulder + leg.fk(&Vector3::from(self.p.home[l])))
+        });
+        let mean = |v: &[Vector3<f64>; LEGS]| v.iter().sum::<Vector3<f64>>() / LEGS as f64;
+        let (mr, mf) = (mean(&rest), mean(&self.footprint));
+        // the heading that turns the resting feet onto the standing ones (2-D Procrustes)
+        let (mut c, mut s) = (0.0, 0.0);
+        for (r, f) in rest.iter().zip(&self.footprint) {
+            let (a, b) = ((r - mr).xy(), (f - mf).xy());
+            c += a.dot(&b);
+            s += a.perp(&b);
+        }
+        let max_yaw = self.p.stand.max_yaw_rad;
+        let yaw = if c > 0.0 { s.atan2(c).clamp(-max_yaw, max_yaw) } else { 0.0 };
+        let (cy, sy) = (yaw.cos(), yaw.sin());
+        let xy = mf.xy() - nalgebra::Vector2::new(cy * mr.x - sy * mr.y, sy * mr.x + cy * mr.y);
+        let lowest = mf.z + self.rest_height() + SIT_JOINT_FINISH_M;
+        let mut to = Pose { xyz: [xy.x, xy.y, lowest], rpy: [self.rest_rpy[0], self.rest_rpy[1], yaw] };
+        while to.xyz[2] < from.xyz[2] && !self.lowering_reaches(from, &to) {
+            to.xyz[2] += SIT_RAISE_STEP_M;
+        }
+        if to.xyz[2] >= from.xyz[2] {
+            // (nothing lower is reachable: the settle starts where it stands)
+            to.xyz = from.xyz;
+        }
+        to
+    }
+
+    /// Every leg reaches its foot on the footprint, inside its bounds by
+    /// `SIT_BOUND_MARGIN_RAD`, along the straight foot-space path from `from` to `to`.
+    fn lowering_reaches(&self, from: &Pose, to: &Pose) -> bool {
+        (0..=SIT_PATH_SAMPLES).all(|k| {
+            let u = k as f64 / SIT_PATH_SAMPLES as f64;
+            let lerp = |a: &[f64; 3], b: &[f64; 3]| -> [f64; 3] { std::array::from_fn(|i| a[i] + u * (b[i] - a[i])) };
+            let (xyz, rpy) = (Vector3::from(lerp(&from.xyz, &to.xyz)), lerp(&from.rpy, &to.rpy));
+            let rt = rotation(&rpy).transpose();
+            (0..LEGS).all(|l| {
+                let leg = &self.body.model.legs[l];
+                let Ok(q) = leg.ik(&(rt * (self.footprint[l] - xyz) - leg.shoulder)) else { return false };
+                (0..JOINTS_PER_LEG).all(|j| {
+                    let b = &self.p.bounds[l * JOINTS_PER_LEG + j];
+                    q[j] >= b.lower_rad + SIT_BOUND_MARGIN_RAD && q[j] <= b.upper_rad - SIT_BOUND_MARGIN_RAD
+                })
+            })
+        })
     }
 
     /// The stand-up's and the sit-down's next stage, when one ends (`at`: the
@@ -758,6 +895,9 @@ impl Controller {
             (State::SittingDown, _) => {
                 self.state = State::Idle;
                 self.phase = Phase::None;
+                if std::mem::take(&mut self.stand_after_sit) {
+                    self.start_stand_up(t);
+                }
             }
             _ => {}
         }
@@ -885,7 +1025,7 @@ impl Controller {
                 }
             }
             Phase::Stand => self.standing(dt),
-            Phase::Walk => self.walking(dt),
+            Phase::Walk => self.walking(t, dt),
             Phase::Hold { .. } if self.stand_after_homing => {
                 // homing was the first half of a `stand`
                 self.stand_after_homing = false;
@@ -1100,7 +1240,7 @@ impl Controller {
     /// chassis' horizontal motion and the feet from the gait planner. A stop
     /// that has brought the feet home stands, re-basing the ground frame under
     /// the chassis (standing's frame has the chassis over its origin).
-    fn walking(&mut self, dt: f64) -> Result<[Cmd; SERVOS], FaultCause> {
+    fn walking(&mut self, t: Nanos, dt: f64) -> Result<[Cmd; SERVOS], FaultCause> {
         let before = self.advance_posture(dt);
         // measured: the estimate's velocity in the chassis frame, and the yaw rate
         let vb = self.est.rot.transpose() * self.est.velocity;
@@ -1185,6 +1325,9 @@ impl Controller {
             self.contacts = [true; LEGS];
             self.state = State::Standing;
             self.phase = Phase::Stand;
+            if std::mem::replace(&mut self.after_walk, AfterWalk::Stand) == AfterWalk::Sit {
+                self.start_sit_down(t);
+            }
         }
         Ok(cmds)
     }
