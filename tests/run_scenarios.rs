@@ -134,11 +134,11 @@ fn a_servo_fault_faults() {
 }
 
 #[test]
-fn a_brownout_faults_on_the_filtered_battery_voltage() {
+fn a_brownout_of_one_servo_faults_at_once() {
     let v = fault_run("brownout", "{ servo = 31, kind = \"brownout\" }", "");
-    assert_eq!((v["final_state"].as_str().unwrap(), first_fault(&v).as_str()), ("fault", "battery"), "{}", v["faults"]);
-    // filtered: not at once
-    assert!(f(&v["faults"][0]["t"]) - 6.0 > 0.05, "{}", v["faults"]);
+    // one servo's supply low while the others' is not: its own, not the battery's sag (which is filtered)
+    assert_eq!((v["final_state"].as_str().unwrap(), first_fault(&v).as_str()), ("fault", "servo_supply"), "{}", v["faults"]);
+    assert!(f(&v["faults"][0]["t"]) - 6.0 <= 0.1, "{}", v["faults"]);
 }
 
 #[test]

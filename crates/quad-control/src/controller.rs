@@ -544,7 +544,7 @@ impl Controller {
         }
         let imu = &input.imu;
         if !self.p.imu_available {
-            return self.battery_rule();
+            return self.battery_rule(input);
         }
         if self.est.imu_rejected {
             return Some(FaultCause::NonFinite { what: "the IMU sample (or its attitude is not a rotation)" });
@@ -559,12 +559,30 @@ impl Controller {
                 return Some(FaultCause::Tilt { rad: tilt, limit: sf.max_tilt_rad });
             }
         }
-        self.battery_rule()
+        self.battery_rule(input)
     }
 
-    fn battery_rule(&self) -> Option<FaultCause> {
+    fn battery_rule(&self, input: &CycleInput) -> Option<FaultCause> {
         let sf = &self.p.safety;
         let v_min = sf.min_cell_v * sf.battery_cells as f64;
+        // one servo low while the others are not: its own supply, not the battery's sag
+        let reading = |i: usize| input.servos[i].state.filter(|_| input.servos[i].fresh).map(|st| st.voltage_v).filter(|v| v.is_finite());
+        let (mut low, mut read, mut first) = (0, 0, None);
+        for i in 0..SERVOS {
+            if let Some(v) = reading(i) {
+                read += 1;
+                if v < v_min {
+                    low += 1;
+                    first = first.or(Some((i, v)));
+                }
+            }
+        }
+        if let Some((i, volts)) = first
+            && low <= read / 4
+        {
+            let e = self.p.map.entries()[i];
+            return Some(FaultCause::ServoSupply { servo: e.servo, can_id: e.can_id, volts, limit: v_min });
+        }
         if self.est.battery_v < v_min {
             return Some(FaultCause::Battery { volts: self.est.battery_v, limit: v_min });
         }
@@ -572,7 +590,7 @@ impl Controller {
     }
 
     fn enter_fault(&mut self, cause: FaultCause, t: Nanos) {
-        if matches!(cause, FaultCause::ServoReset { .. } | FaultCause::ServoLost { .. } | FaultCause::BusFailed { .. } | FaultCause::Battery { .. }) {
+        if matches!(cause, FaultCause::ServoReset { .. } | FaultCause::ServoLost { .. } | FaultCause::BusFailed { .. } | FaultCause::Battery { .. } | FaultCause::ServoSupply { .. }) {
             // a servo that rebooted (or may have: lost, or its supply sagged) lost its reference
             self.homed = false;
         }

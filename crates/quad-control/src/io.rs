@@ -296,6 +296,15 @@ pub enum FaultCause {
         volts: f64,
         limit: f64,
     },
+    /// One servo's own supply below the battery threshold while most of the
+    /// others read above it: a brown-out or its wiring, not the battery's sag
+    /// (which every servo would share): at once, unfiltered.
+    ServoSupply {
+        servo: ServoId,
+        can_id: u8,
+        volts: f64,
+        limit: f64,
+    },
     JointOutOfBounds {
         servo: ServoId,
         can_id: u8,
@@ -340,6 +349,7 @@ impl FaultCause {
             FaultCause::ImuLost { .. } => "imu_lost",
             FaultCause::Overruns { .. } => "overruns",
             FaultCause::Battery { .. } => "battery",
+            FaultCause::ServoSupply { .. } => "servo_supply",
             FaultCause::JointOutOfBounds { .. } => "joint_out_of_bounds",
             FaultCause::NonFinite { .. } => "non_finite",
             FaultCause::Tracking { .. } => "joint_tracking",
@@ -361,6 +371,7 @@ impl fmt::Display for FaultCause {
             FaultCause::ImuLost { cycles } => write!(f, "no valid IMU sample for {cycles} cycles"),
             FaultCause::Overruns { streak } => write!(f, "the loop overran {streak} periods in a row"),
             FaultCause::Battery { volts, limit } => write!(f, "battery at {volts:.2} V (filtered), below {limit:.2} V"),
+            FaultCause::ServoSupply { can_id, volts, limit, .. } => write!(f, "servo {can_id}'s supply at {volts:.2} V, below {limit:.2} V while the others' is not (a brown-out or its wiring)"),
             FaultCause::JointOutOfBounds { can_id, rad, lower, upper, .. } => write!(f, "servo {can_id}'s joint at {rad:.4} rad, outside [{lower:.4}, {upper:.4}] rad"),
             FaultCause::NonFinite { what } => write!(f, "{what} is not finite"),
             FaultCause::Tracking { can_id, error_rad, .. } => write!(f, "servo {can_id}'s joint is {error_rad:.3} rad from its command (stuck or overloaded)"),

@@ -546,7 +546,7 @@ impl ServoOut {
 }
 
 /// The fault kinds in code order (`RecordOut::fault_kind` = 1 + index).
-pub const FAULT_KINDS: [&str; 14] = [
+pub const FAULT_KINDS: [&str; 15] = [
     "servo_lost",
     "servo_fault",
     "servo_reset",
@@ -561,6 +561,7 @@ pub const FAULT_KINDS: [&str; 14] = [
     "homing_timeout",
     "diagnostic",
     "kinematics",
+    "servo_supply",
 ];
 
 fn name24(s: &str) -> [u8; 24] {
@@ -682,6 +683,10 @@ impl RecordOut {
                 FaultCause::ImuLost { cycles } => o.fault_count = cycles,
                 FaultCause::Tilt { rad, limit } => o.fault_values[..2].copy_from_slice(&[rad, limit]),
                 FaultCause::Battery { volts, limit } => o.fault_values[..2].copy_from_slice(&[volts, limit]),
+                FaultCause::ServoSupply { servo: s, can_id, volts, limit } => {
+                    servo(s, can_id, &mut o);
+                    o.fault_values[..2].copy_from_slice(&[volts, limit]);
+                }
                 FaultCause::JointOutOfBounds { servo: s, can_id, rad, lower, upper } => {
                     servo(s, can_id, &mut o);
                     o.fault_values = [rad, lower, upper];

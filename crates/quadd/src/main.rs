@@ -19,6 +19,8 @@ use clap::{Parser, Subcommand};
 
 mod bus_cmd;
 mod doctor;
+#[cfg(feature = "sim")]
+mod fuzz;
 mod gamepad;
 #[cfg(feature = "sim")]
 mod inbox;
@@ -114,6 +116,37 @@ enum Command {
         pad: PadArgs,
         #[command(flatten)]
         ipc: ipc::IpcArgs,
+    },
+    /// Seeded operator sequences on the simulated robot, in lockstep, scored by its truth
+    /// (no fault, no fall, limits, sit, stop, velocity tracking); failures shrunk into scenario files.
+    #[cfg(feature = "sim")]
+    Fuzz {
+        /// Robot configuration.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// How many sequences.
+        #[arg(long, default_value_t = 40)]
+        sequences: usize,
+        /// The run's seed: sequence i's seed follows from it.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Sequences run at once (threads).
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// Shortest and longest sequence, s of simulated time.
+        #[arg(long, default_value_t = 30.0)]
+        min_s: f64,
+        #[arg(long, default_value_t = 90.0)]
+        max_s: f64,
+        /// Where failing sequences are written, shrunk, as scenario files.
+        #[arg(long, default_value_os_t = fuzz::default_out())]
+        out: PathBuf,
+        /// Score this scenario file against the invariants instead.
+        #[arg(long, value_name = "FILE")]
+        check: Option<PathBuf>,
+        /// The report as JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// The operator's gamepad: `list` the event devices, `check` a recording.
     Gamepad {
@@ -336,6 +369,8 @@ fn main() -> ExitCode {
         Command::RtTest { seconds, rate, config, rt, json } => load_config(config.as_deref(), true)
             .and_then(|cfg| rt_test::run(&rt_test::RtTestOptions { seconds, rate_hz: rate.unwrap_or(cfg.control.loop_rate_hz), rt: rt.setup(), json }).map(|t| (t, true))),
         Command::Servos { config, command } => servos_cmd::run(config.as_deref(), command),
+        #[cfg(feature = "sim")]
+        Command::Fuzz { config, sequences, seed, jobs, min_s, max_s, out, check, json } => fuzz::run(fuzz::FuzzOptions { config, sequences, seed, jobs, min_s, max_s, out, check, json }),
         #[cfg(feature = "sim")]
         Command::Sim { config, command } => sim_cmd::run(config.as_deref(), command).map(|t| (t, true)),
         Command::Log { command: Some(command), .. } => telemetry::run_log(command),

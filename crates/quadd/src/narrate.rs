@@ -62,3 +62,30 @@ pub(crate) fn say(quiet: bool, t: f64, what: &str) {
         let _ = writeln!(std::io::stdout(), "t = {t:7.3} s  {what}");
     }
 }
+
+/// A run's summary in a few lines a person reads: how far it walked, how fast,
+/// the pushes it took, falls, faults, frames outside the limits (the simulator's
+/// truth; on hardware, what the controller saw).
+pub(crate) fn run_summary(summary: &Value) -> String {
+    use std::fmt::Write as _;
+    let segs = summary["segments"].as_array().map_or(&[][..], |v| &v[..]);
+    let walked: f64 = segs.iter().filter_map(|s| s["path_m"].as_f64()).sum();
+    let peak = segs.iter().filter_map(|s| s["peak_speed_mps"].as_f64()).fold(0.0, f64::max);
+    let fell_at = summary["fell_at"].as_f64();
+    let pushes: Vec<f64> = segs.iter().filter(|s| s["entry"].get("push").is_some()).filter_map(|s| s["t0"].as_f64()).collect();
+    let survived = pushes.iter().filter(|&&t| fell_at.is_none_or(|f| f < t)).count();
+    let faults = summary["faults"].as_array().map_or(0, Vec::len);
+    let mut out = String::new();
+    let _ = writeln!(out, "summary:");
+    if !segs.is_empty() {
+        let _ = writeln!(out, "  walked        {walked:.2} m (chassis path, simulator truth), peak speed {peak:.2} m/s");
+        let _ = writeln!(out, "  pushes        {survived} of {} survived", pushes.len());
+        let _ = writeln!(out, "  falls         {}", if summary["fell"] == true { format!("1 (at {:.2} s)", fell_at.unwrap_or(f64::NAN)) } else { "none".into() });
+    }
+    let _ = writeln!(out, "  faults        {faults}{}", summary["faults"].as_array().and_then(|f| f.first()).map_or(String::new(), |f| format!(" (first: {})", f["cause"].as_str().unwrap_or(""))));
+    if let Some(n) = summary["limits_violated"].as_u64() {
+        let _ = writeln!(out, "  limits        {n} frame(s) outside the configured limits");
+    }
+    let _ = writeln!(out, "  final state   {}", summary["final_state"].as_str().unwrap_or("?"));
+    out
+}

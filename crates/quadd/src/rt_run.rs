@@ -179,6 +179,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     for e in &scenario.entries {
         match e.action {
             Action::BusError { .. } => return Err(format!("{}: bus errors are injected only in --lockstep runs (the simulated network)", scenario.file.display())),
+            Action::ImuLost => return Err(format!("{}: a lost IMU is injected only in --lockstep runs", scenario.file.display())),
             Action::Push { .. } | Action::ServoFault { .. } if hardware => return Err(format!("{}: pushes and injected faults need the simulator", scenario.file.display())),
             _ => {}
         }
@@ -469,7 +470,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
                     let _ = mb.sim_events.push(SimEvent::Fault { can_id, kind });
                     say(opts.quiet, t, &format!("inject: servo {can_id} {kind:?}"));
                 }
-                Action::BusError { .. } => unreachable!("refused above"),
+                Action::BusError { .. } | Action::ImuLost => unreachable!("refused above"),
             }
             next_entry += 1;
         }
@@ -576,6 +577,9 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     if let Some(path) = &opts.summary_json {
         let text = serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?;
         std::fs::write(path, text + "\n").map_err(|e| format!("{}: cannot write: {e}", path.display()))?;
+    }
+    if !opts.quiet {
+        print!("{}", crate::narrate::run_summary(&summary));
     }
     let pe = &stats.period_error;
     Ok(format!(

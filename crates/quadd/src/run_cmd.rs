@@ -105,6 +105,9 @@ pub(crate) struct Segment {
     link_contact_cycles: u64,
     chassis_contact_cycles: u64,
     max_joint_rate: f64,
+    /// The chassis' horizontal path length (truth), m, and its fastest horizontal speed, m/s.
+    path_m: f64,
+    peak_speed_mps: f64,
     est_height_err: Option<f64>,
     est_vel_err: Option<f64>,
     state_end: State,
@@ -147,6 +150,8 @@ impl Segment {
             link_contact_cycles: 0,
             chassis_contact_cycles: 0,
             max_joint_rate: 0.0,
+            path_m: 0.0,
+            peak_speed_mps: 0.0,
             est_height_err: None,
             est_vel_err: None,
             state_end: State::Idle,
@@ -175,6 +180,8 @@ impl Segment {
         }
         self.yaw_change += d;
         self.last_yaw = p[5];
+        self.path_m += (p[0] - self.truth_end[0]).hypot(p[1] - self.truth_end[1]);
+        self.peak_speed_mps = self.peak_speed_mps.max(s.chassis_linvel.x.hypot(s.chassis_linvel.y));
         self.truth_end = p;
         self.max_tilt = self.max_tilt.max(tilt(s, ground));
         self.min_height = self.min_height.min(p[2]);
@@ -227,6 +234,8 @@ impl Segment {
             "link_contact_fraction": num(self.link_contact_cycles as f64 / self.cycles as f64),
             "chassis_contact_fraction": num(self.chassis_contact_cycles as f64 / self.cycles as f64),
             "max_joint_rate_rad_s": self.max_joint_rate,
+            "path_m": self.path_m,
+            "peak_speed_mps": self.peak_speed_mps,
             "touchdowns_early": self.touchdowns_end[0] - self.touchdowns_start[0],
             "touchdowns_late": self.touchdowns_end[1] - self.touchdowns_start[1],
             "ground_not_found": self.touchdowns_end[2] - self.touchdowns_start[2],
@@ -328,10 +337,44 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         (None, false) => Scenario::load(&cfg.file.parent().unwrap_or(Path::new(".")).join("scenarios/demo.toml"), &servo_ok, &bus_ok)?,
         (None, true) => Scenario::parse(crate::scenario::DEMO, Path::new("<built-in>/scenarios/demo.toml"), &servo_ok, &bus_ok)?,
     };
+    let (summary, end) = play(&cfg, params, model, &scenario, &opts, &mut |_| {})?;
+    if let Some(path) = &opts.summary_json {
+        let text = serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?;
+        std::fs::write(path, text + "\n").map_err(|e| format!("{}: cannot write: {e}", path.display()))?;
+    }
+    if !opts.quiet {
+        print!("{}", crate::narrate::run_summary(&summary));
+    }
+    Ok(end)
+}
+
+/// What one lockstep cycle shows a scorer that watches from outside the
+/// controller: the operator command it was given, its record and commands,
+/// and the simulator's truth (which the controller never sees).
+pub(crate) struct Tick<'a> {
+    pub(crate) t_s: f64,
+    pub(crate) op: &'a OperatorCommand,
+    pub(crate) record: &'a CycleRecord,
+    pub(crate) commands: &'a [ServoCommand; SERVOS],
+    pub(crate) truth: &'a RobotState,
+    pub(crate) ground: &'a Ground,
+}
+
+/// Plays `scenario` on the simulated robot: the summary (scored by the
+/// simulator's truth) and the final line to print; `observe` sees every cycle.
+pub(crate) fn play(
+    cfg: &quad_config::RobotConfig,
+    params: ControlParams,
+    model: RobotModel,
+    scenario: &Scenario,
+    opts: &RunOptions,
+    observe: &mut dyn FnMut(&Tick),
+) -> Result<(Value, String), String> {
+    let map = params.map;
     let w = scenario.world.clone();
     let ground = Ground::tilted(w.slope_deg.unwrap_or(0.0).to_radians());
 
-    let (sim, net) = build_sim(&cfg, &params, &model, &w);
+    let (sim, net) = build_sim(cfg, &params, &model, &w);
     let max_velocity = params.bounds.iter().map(|b| b.velocity_rad_s).fold(0.0, f64::max);
     let limits = CommandLimits { max_torque_nm: cfg.servo.max_torque_nm, max_velocity_rad_s: max_velocity, max_watchdog_timeout_s: cfg.servo.watchdog_timeout_s };
     let period_ns = (1e9 / cfg.control.loop_rate_hz).round() as u64;
@@ -339,14 +382,14 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
     let stand_height = params.stand.height_m;
     let (log_tx, mut logger) = match &opts.log {
         Some(path) => {
-            let meta = crate::telemetry::log_meta(&cfg, &params, cfg.control.loop_rate_hz, if opts.lockstep { "lockstep simulation" } else { "simulation paced to the wall clock" })?;
+            let meta = crate::telemetry::log_meta(cfg, &params, cfg.control.loop_rate_hz, if opts.lockstep { "lockstep simulation" } else { "simulation paced to the wall clock" })?;
             let (tx, rx) = std::sync::mpsc::sync_channel::<quad_telemetry::CycleFrame>(256);
             (Some(tx), Some(crate::telemetry::Logger::spawn(path.clone(), meta, opts.log_options, crate::telemetry::Feed::Blocking(rx))?))
         }
         None => (None, None),
     };
     let mut pad = match &opts.gamepad {
-        Some(c @ crate::gamepad::PadChoice::Replay(_)) => Some(crate::gamepad::RunPad::new(c, &cfg)?),
+        Some(c @ crate::gamepad::PadChoice::Replay(_)) => Some(crate::gamepad::RunPad::new(c, cfg)?),
         Some(crate::gamepad::PadChoice::Device(_)) => {
             return Err("--gamepad: a live gamepad needs the real-time loop (without --lockstep); in lockstep play a recording with --gamepad-replay FILE".into());
         }
@@ -386,6 +429,7 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
     let mut overruns = 0u64;
     let mut line = String::new();
     let mut last_rec: Option<CycleRecord> = None;
+    let mut imu_lost = false;
     loop {
         let now = quad_can::Transport::now(&ls.bus.transport);
         if now >= duration_ns {
@@ -430,6 +474,10 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
                     ls.bus.transport.set_bus_fault(bus, BusFault { burst, persistent });
                     say(opts.quiet, t_s, &format!("inject: bus {bus} error{}", if persistent { " (persistent)" } else { "" }));
                 }
+                Action::ImuLost => {
+                    imu_lost = true;
+                    say(opts.quiet, t_s, "inject: the IMU lost");
+                }
             }
             next_entry += 1;
         }
@@ -468,7 +516,7 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         for (i, h) in health.iter().enumerate() {
             input.servos[i] = ServoInput { fresh: h.fresh, state: h.last.map(|(s, _)| s) };
         }
-        if let Some(s) = ls.sim.imu() {
+        if let Some(s) = ls.sim.imu().filter(|_| !imu_lost) {
             let q = s.attitude.quaternion();
             input.imu = ImuInput { valid: true, attitude_wxyz: [q.w, q.i, q.j, q.k], rate_rad_s: s.rate_rad_s.into(), accel_mps2: s.accel_mps2.into() };
         }
@@ -514,6 +562,7 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         if let Some(seg) = segments.last_mut() {
             seg.observe(&model, &truth, &ground, &rec);
         }
+        observe(&Tick { t_s: t_rec, op: &op, record: &rec, commands: &commands, truth: &truth, ground: &ground });
         last_rec = Some(rec);
     }
     let (violated, first_violation) = ls.sim.limits_violated();
@@ -542,10 +591,6 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         "log": log_stats.as_ref().map(|s| json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes })),
         "segments": segments.iter().map(Segment::to_json).collect::<Vec<_>>(),
     });
-    if let Some(path) = &opts.summary_json {
-        let text = serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?;
-        std::fs::write(path, text + "\n").map_err(|e| format!("{}: cannot write: {e}", path.display()))?;
-    }
     let mut end = String::new();
     let _ = write!(
         end,
@@ -557,5 +602,5 @@ pub fn run(opts: RunOptions) -> Result<String, String> {
         narrator.faults.len(),
         violated
     );
-    Ok(end)
+    Ok((summary, end))
 }

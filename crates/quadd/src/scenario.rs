@@ -18,7 +18,7 @@
 //! push = { force = [0.0, 30.0, 0.0], seconds = 0.2 }   # N, world frame, at the chassis
 //! [[at]]
 //! t = 9.0
-//! fault = { servo = 23, kind = "silent" }  # silent | fault | stuck | brownout; or { bus = 2, kind = "error", persistent = true }
+//! fault = { servo = 23, kind = "silent" }  # silent | fault | stuck | brownout; or { bus = 2, kind = "error", persistent = true }; or { imu = "lost" }
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -109,6 +109,9 @@ struct RawPush {
 struct RawFault {
     servo: Option<u8>,
     bus: Option<u8>,
+    /// `imu = "lost"`: the IMU stops answering.
+    imu: Option<String>,
+    #[serde(default)]
     kind: String,
     #[serde(default)]
     persistent: bool,
@@ -134,6 +137,8 @@ pub enum Action {
     Push { force: [f64; 3], seconds: f64 },
     ServoFault { can_id: u8, kind: ServoFaultKind },
     BusError { bus: u8, persistent: bool },
+    /// The IMU stops answering (for the rest of the run).
+    ImuLost,
 }
 
 /// One scripted entry.
@@ -173,6 +178,7 @@ impl Entry {
             Action::Push { force, seconds } => json!({ "push": { "force": force, "seconds": seconds } }),
             Action::ServoFault { can_id, kind } => json!({ "fault": { "servo": can_id, "kind": format!("{kind:?}").to_lowercase() } }),
             Action::BusError { bus, persistent } => json!({ "fault": { "bus": bus, "kind": "error", "persistent": persistent } }),
+            Action::ImuLost => json!({ "fault": { "imu": "lost" } }),
         }
     }
 }
@@ -328,6 +334,16 @@ impl Scenario {
             } else {
                 only(&[])?;
                 let fl = e.fault.as_ref().expect("one of the three");
+                if let Some(imu) = &fl.imu {
+                    if fl.servo.is_some() || fl.bus.is_some() || !fl.kind.is_empty() || fl.persistent {
+                        return Err(at("fault.imu", "an IMU fault takes no servo, bus, kind or persistent".into()));
+                    }
+                    if imu != "lost" {
+                        return Err(at("fault.imu", format!("`{imu}`: expected lost")));
+                    }
+                    entries.push(Entry { t: e.t, action: Action::ImuLost });
+                    continue;
+                }
                 match (fl.servo, fl.bus, fl.kind.as_str()) {
                     (Some(_), Some(_), _) => return Err(at("fault", "name a servo or a bus, not both".into())),
                     (None, Some(bus), "error") => {
