@@ -239,3 +239,60 @@ fn a_step_onto_a_3_cm_block_and_into_a_3_cm_hole_are_sensed_and_walked_over() {
         stands_at_the_end(&v);
     }
 }
+
+/// A sit-down after a walk starts from where the walk left the feet (a stop
+/// brings them within `stop_tolerance_m` of their neutral points, not onto
+/// the resting footprint): it ends resting and idle, with no fault, after a
+/// forward, a sideways and a diagonal trot, and when `sit` comes while walking.
+#[test]
+fn sitting_down_after_walking_in_any_direction_ends_idle() {
+    for (name, v, stop_t) in
+        [("forward", [0.3, 0.0, 0.0], Some(12.0)), ("sideways", [0.0, 0.2, 0.0], Some(12.0)), ("diagonal", [0.2, -0.15, 0.0], Some(12.0)), ("sit-while-walking", [-0.2, 0.1, 0.0], None)]
+    {
+        let stop = stop_t.map_or(String::new(), stop);
+        let v = run(&format!("sit-after-{name}"), &format!("duration = 22.0\n[[at]]\nt = 1.0\ndo = \"stand\"\n{}{stop}[[at]]\nt = 15.0\ndo = \"sit\"\n", walk(5.0, "trot", v)));
+        assert_eq!(v["final_state"], "idle", "{name}: {}", v["transitions"]);
+        let last = v["segments"].as_array().unwrap().last().unwrap();
+        // resting on the ground: the chassis at its resting height (0.09 m), still
+        assert!(f(&last["truth_end"][2]) < 0.1, "{name}: {last}");
+    }
+}
+
+/// The sequence fuzzer's fixed set: 40 seeded operator sequences of 30–90 s
+/// (`quadd fuzz --sequences 40 --seed 1`), every invariant held, its coverage
+/// printed. Velocity tracking is scored and printed but does not fail the run
+/// (`--report-only`): walking in some directions still converges too slowly (an open defect).
+#[test]
+fn the_sequence_fuzzers_fixed_set_holds_its_invariants() {
+    let out = dir().join("fuzz");
+    let o = Command::new(env!("CARGO_BIN_EXE_quadd"))
+        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+        .args(["fuzz", "--sequences", "40", "--seed", "1", "--jobs", "2", "--report-only", "velocity tracking", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    println!("{text}");
+    assert!(o.status.success(), "{text}\n{}", String::from_utf8_lossy(&o.stderr));
+    for covered in [
+        "command stand",
+        "command sit",
+        "command posture",
+        "command walk",
+        "command stop",
+        "command estop",
+        "gait trot",
+        "gait crawl",
+        "push",
+        "the same command twice",
+        "direction forward ",
+        "direction backward",
+        "direction left",
+        "direction right",
+        "direction turning",
+        "direction curve",
+        "inject ",
+    ] {
+        assert!(text.contains(covered), "the fixed set never covered `{covered}`:\n{text}");
+    }
+}

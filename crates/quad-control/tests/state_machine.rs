@@ -627,3 +627,35 @@ fn a_fault_in_the_cycle_of_a_clear_is_not_lost() {
     assert_eq!(out.record.state, State::Fault);
     assert!(matches!(out.record.fault, Some(FaultCause::ServoLost { can_id: 21, .. })), "{:?}", out.record.fault);
 }
+
+#[test]
+fn a_sit_half_way_up_goes_back_down_and_a_stand_half_way_down_rises_again() {
+    let (mut c, mut p) = standing();
+    p.command(Request::Sit);
+    p.until(&mut c, State::Idle, 10.0);
+    // half-way up: back down, to idle
+    p.command(Request::Stand);
+    p.run(&mut c, 1.5);
+    p.command(Request::Sit);
+    let out = p.cycle(&mut c);
+    assert_eq!((result(&out), out.record.state), (CommandResult::Accepted, State::SittingDown));
+    let out = p.until(&mut c, State::Idle, 10.0);
+    assert!(out.commands.iter().all(|c| *c == ServoCommand::Stop), "{:?}", out.commands);
+    // half-way down: up again, to standing
+    p.command(Request::Stand);
+    p.until(&mut c, State::Standing, 10.0);
+    p.command(Request::Sit);
+    p.run(&mut c, 1.0);
+    p.command(Request::Stand);
+    let out = p.cycle(&mut c);
+    assert_eq!((result(&out), out.record.state), (CommandResult::Accepted, State::StandingUp));
+    p.until(&mut c, State::Standing, 10.0);
+    // a sit while walking stops the walk first, then sits
+    p.command(Request::Walk { gait: Gait::Trot, velocity: [0.2, 0.0, 0.0] });
+    p.run(&mut c, 2.0);
+    p.command(Request::Sit);
+    let out = p.cycle(&mut c);
+    assert_eq!((result(&out), out.record.state), (CommandResult::Accepted, State::Walking));
+    p.until(&mut c, State::SittingDown, 5.0);
+    p.until(&mut c, State::Idle, 10.0);
+}

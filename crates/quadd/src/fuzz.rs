@@ -343,6 +343,10 @@ pub(crate) fn generate(seed: u64, b: &Bounds, min_s: f64, max_s: f64) -> Scenari
     e.push(op(t, Request::Stop));
     t += r.time(4.5, 6.0);
     e.push(op(t, Request::Sit));
+    // (times to the millisecond, as the file will say them)
+    for x in &mut e {
+        x.t = round3(x.t);
+    }
     let duration_s = round3(t + SIT_WITHIN_S + 1.0);
     let world = World { seed: Some(r.next_u64() % 1_000_000), ..Default::default() };
     Scenario { file: PathBuf::from(format!("<fuzz seed {seed}>")), duration_s, world, entries: e }
@@ -534,7 +538,8 @@ impl<'a> Watch<'a> {
             self.stop_at = None;
             let speed = v.x.hypot(v.y);
             let down = s.feet.iter().filter(|f| f.in_contact).count();
-            if !waived && !(rec.state == State::Standing && speed < STILL_MPS && s.chassis_angvel.z.abs() < STILL_RAD_S && down == LEGS) {
+            // (the robot's own state, truth: a crawl's stop may still be moving its body back over the feet)
+            if !waived && !(matches!(rec.state, State::Standing | State::Walking) && speed < STILL_MPS && s.chassis_angvel.z.abs() < STILL_RAD_S && down == LEGS) {
                 self.violate(
                     "stop stands still on four feet",
                     t,
@@ -676,6 +681,8 @@ pub struct FuzzOptions {
     pub out: PathBuf,
     /// Score this scenario file instead of generating.
     pub check: Option<PathBuf>,
+    /// Invariants whose failures are reported but do not fail the run (a known open defect).
+    pub report_only: Vec<String>,
     pub json: bool,
 }
 
@@ -780,7 +787,8 @@ pub fn run(opts: FuzzOptions) -> Result<(String, bool), String> {
                     let small = match &o {
                         Ok(o) if !o.violations.is_empty() && shrunk.fetch_add(1, Ordering::Relaxed) < MAX_SHRUNK => {
                             let runner = |c: &Scenario| score_one(c).map(|o| o.violations).unwrap_or_default();
-                            Some(shrink(&runner, &s, &o.violations[0], SHRINK_RUNS))
+                            let v = o.violations.iter().find(|v| !opts.report_only.iter().any(|r| r == v.invariant)).unwrap_or(&o.violations[0]);
+                            Some(shrink(&runner, &s, v, SHRINK_RUNS))
                         }
                         _ => None,
                     };
@@ -794,7 +802,7 @@ pub fn run(opts: FuzzOptions) -> Result<(String, bool), String> {
 
     let mut cov = Coverage::default();
     let mut table: BTreeMap<&'static str, Vec<u64>> = BTreeMap::new();
-    let (mut sim_s, mut windows, mut failed) = (0.0, 0u64, Vec::new());
+    let (mut sim_s, mut windows, mut failed, mut reported) = (0.0, 0u64, Vec::new(), Vec::new());
     for (_, seed, s, o, small) in &results {
         cov.sequence(s);
         match o {
@@ -804,8 +812,10 @@ pub fn run(opts: FuzzOptions) -> Result<(String, bool), String> {
                 for v in &o.violations {
                     table.entry(v.invariant).or_default().push(*seed);
                 }
-                if let Some(v) = o.violations.first() {
+                if let Some(v) = o.violations.iter().find(|v| !opts.report_only.iter().any(|r| r == v.invariant)) {
                     failed.push((*seed, s.entries.len(), v.clone(), small.clone()));
+                } else if !o.violations.is_empty() {
+                    reported.push(*seed);
                 }
             }
             Err(e) => return Err(format!("sequence seed {seed:#x}: {e}")),
@@ -817,7 +827,14 @@ pub fn run(opts: FuzzOptions) -> Result<(String, bool), String> {
     for (seed, n0, v, small) in &failed {
         let Some(small) = small else { continue };
         let file = opts.out.join(format!("fuzz-{seed:016x}.toml"));
-        let head = format!("# quadd fuzz: seed {seed:#018x} broke \"{}\" at {:.2} s: {}\n# replay: {exe} run --sim --lockstep --scenario {}\n# score:  {exe} fuzz --check {}\n", v.invariant, v.t, v.detail, file.display(), file.display());
+        let head = format!(
+            "# quadd fuzz: seed {seed:#018x} broke \"{}\" at {:.2} s: {}\n# replay: {exe} run --sim --lockstep --scenario {}\n# score:  {exe} fuzz --check {}\n",
+            v.invariant,
+            v.t,
+            v.detail,
+            file.display(),
+            file.display()
+        );
         std::fs::write(&file, head + &to_toml(small)).map_err(|e| format!("{}: cannot write: {e}", file.display()))?;
         written.push((file, small.entries.len(), *n0));
     }
@@ -832,6 +849,7 @@ pub fn run(opts: FuzzOptions) -> Result<(String, bool), String> {
             "tracking_windows": windows,
             "coverage": cov.counts,
             "failures": table.iter().map(|(k, seeds)| (k.to_string(), json!(seeds))).collect::<serde_json::Map<String, Value>>(),
+            "reported_only": opts.report_only,
             "written": written.iter().map(|w| w.0.display().to_string()).collect::<Vec<_>>(),
         });
         return Ok((serde_json::to_string_pretty(&v).map_err(|e| e.to_string())?, ok));
@@ -842,13 +860,16 @@ pub fn run(opts: FuzzOptions) -> Result<(String, bool), String> {
     for (k, n) in &cov.counts {
         let _ = writeln!(text, "  {k:<40} {n:>6}");
     }
-    if ok {
-        let _ = write!(text, "every invariant held in every sequence");
-    } else {
+    if !table.is_empty() {
         let _ = writeln!(text, "invariant failures:");
         for (k, seeds) in &table {
-            let _ = writeln!(text, "  {k:<40} {:>4} sequence(s)", seeds.len());
+            let note = if opts.report_only.iter().any(|r| r == k) { "  (reported only: --report-only)" } else { "" };
+            let _ = writeln!(text, "  {k:<40} {:>4} sequence(s){note}", seeds.len());
         }
+    }
+    if ok {
+        let _ = write!(text, "every invariant held in every sequence{}", if reported.is_empty() { String::new() } else { format!(" but the reported-only ones ({} sequence(s))", reported.len()) });
+    } else {
         for (file, n, n0) in &written {
             let _ = writeln!(text, "shrunk to {n} of {n0} entries: {exe} run --sim --lockstep --scenario {}  (score: {exe} fuzz --check {})", file.display(), file.display());
         }

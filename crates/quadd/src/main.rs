@@ -144,6 +144,9 @@ enum Command {
         /// Score this scenario file against the invariants instead.
         #[arg(long, value_name = "FILE")]
         check: Option<PathBuf>,
+        /// Report this invariant's failures without failing the run (repeatable), e.g. "velocity tracking".
+        #[arg(long, value_name = "INVARIANT")]
+        report_only: Vec<String>,
         /// The report as JSON.
         #[arg(long)]
         json: bool,
@@ -370,7 +373,9 @@ fn main() -> ExitCode {
             .and_then(|cfg| rt_test::run(&rt_test::RtTestOptions { seconds, rate_hz: rate.unwrap_or(cfg.control.loop_rate_hz), rt: rt.setup(), json }).map(|t| (t, true))),
         Command::Servos { config, command } => servos_cmd::run(config.as_deref(), command),
         #[cfg(feature = "sim")]
-        Command::Fuzz { config, sequences, seed, jobs, min_s, max_s, out, check, json } => fuzz::run(fuzz::FuzzOptions { config, sequences, seed, jobs, min_s, max_s, out, check, json }),
+        Command::Fuzz { config, sequences, seed, jobs, min_s, max_s, out, check, report_only, json } => {
+            fuzz::run(fuzz::FuzzOptions { config, sequences, seed, jobs, min_s, max_s, out, check, report_only, json })
+        }
         #[cfg(feature = "sim")]
         Command::Sim { config, command } => sim_cmd::run(config.as_deref(), command).map(|t| (t, true)),
         Command::Log { command: Some(command), .. } => telemetry::run_log(command),

@@ -78,7 +78,7 @@ pub(crate) fn run_summary(summary: &Value) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "summary:");
     if !segs.is_empty() {
-        let _ = writeln!(out, "  walked        {walked:.2} m (chassis path, simulator truth), peak speed {peak:.2} m/s");
+        let _ = writeln!(out, "  walked        {walked:.2} m (the chassis' path while walking, simulator truth), peak speed {peak:.2} m/s");
         let _ = writeln!(out, "  pushes        {survived} of {} survived", pushes.len());
         let _ = writeln!(out, "  falls         {}", if summary["fell"] == true { format!("1 (at {:.2} s)", fell_at.unwrap_or(f64::NAN)) } else { "none".into() });
     }

@@ -105,7 +105,7 @@ pub(crate) struct Segment {
     link_contact_cycles: u64,
     chassis_contact_cycles: u64,
     max_joint_rate: f64,
-    /// The chassis' horizontal path length (truth), m, and its fastest horizontal speed, m/s.
+    /// Walking: the chassis' horizontal path length (truth), m, and its fastest horizontal speed, m/s.
     path_m: f64,
     peak_speed_mps: f64,
     est_height_err: Option<f64>,
@@ -180,8 +180,10 @@ impl Segment {
         }
         self.yaw_change += d;
         self.last_yaw = p[5];
-        self.path_m += (p[0] - self.truth_end[0]).hypot(p[1] - self.truth_end[1]);
-        self.peak_speed_mps = self.peak_speed_mps.max(s.chassis_linvel.x.hypot(s.chassis_linvel.y));
+        if rec.state == State::Walking {
+            self.path_m += (p[0] - self.truth_end[0]).hypot(p[1] - self.truth_end[1]);
+            self.peak_speed_mps = self.peak_speed_mps.max(s.chassis_linvel.x.hypot(s.chassis_linvel.y));
+        }
         self.truth_end = p;
         self.max_tilt = self.max_tilt.max(tilt(s, ground));
         self.min_height = self.min_height.min(p[2]);

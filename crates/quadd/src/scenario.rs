@@ -134,9 +134,18 @@ pub enum ServoFaultKind {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Action {
     Operator(Request),
-    Push { force: [f64; 3], seconds: f64 },
-    ServoFault { can_id: u8, kind: ServoFaultKind },
-    BusError { bus: u8, persistent: bool },
+    Push {
+        force: [f64; 3],
+        seconds: f64,
+    },
+    ServoFault {
+        can_id: u8,
+        kind: ServoFaultKind,
+    },
+    BusError {
+        bus: u8,
+        persistent: bool,
+    },
     /// The IMU stops answering (for the rest of the run).
     ImuLost,
 }
