@@ -214,7 +214,9 @@ fn every_transition_and_guard() {
             (Idle, Request::Home) | (Homing, Request::Home) => (true, Homing),
             (Homing, Request::Sit) => (true, Idle),
             (StandingUp, Request::Stand) | (Standing, Request::Stand) => (true, s),
-            (Standing, Request::Sit) => (true, SittingDown),
+            (Standing, Request::Sit) | (StandingUp, Request::Sit) | (SittingDown, Request::Sit) => (true, SittingDown),
+            // half-way down, a stand rises again
+            (SittingDown, Request::Stand) => (true, StandingUp),
             (Standing, Request::Posture(_)) | (Standing, Request::Stop) => (true, Standing),
             (Fault, Request::Clear) | (Estop, Request::Clear) => (true, Idle),
             _ => (false, s),
