@@ -51,8 +51,8 @@ const FRICTION_FOR_SHARING: f64 = 0.6;
 const SIT_JOINT_FINISH_M: f64 = 0.01;
 /// The sit-down's foot-space path keeps every joint this far inside its bounds, rad.
 const SIT_BOUND_MARGIN_RAD: f64 = 0.01;
-/// Where the feet stand too close for the lowest sit height, it is raised by this much at a time, m.
-const SIT_RAISE_STEP_M: f64 = 0.002;
+/// Where the feet stand too close for the lowest sit height, the reachable one is found to this, m.
+const SIT_HEIGHT_TOLERANCE_M: f64 = 0.001;
 /// Points checked along the sit-down's foot-space path.
 const SIT_PATH_SAMPLES: usize = 16;
 /// Plans start this far inside a joint's bounds when the robot rests against them, rad.
@@ -61,6 +61,11 @@ const BOUND_INSET_RAD: f64 = 2e-3;
 const LIMIT_CODES: std::ops::RangeInclusive<i8> = 96..=104;
 /// Fault codes: 32–48.
 const FAULT_CODES: std::ops::RangeInclusive<i8> = 32..=48;
+/// A servo's supply this far below the others' median (moteus reports it in
+/// 0.5 V steps; its own current drops a few tenths across its cable) ...
+const SUPPLY_BELOW_OTHERS_V: f64 = 4.0;
+/// ... and below the battery threshold for this many cycles in a row is its own brown-out.
+const SUPPLY_LOW_CYCLES: u8 = 4;
 /// Consecutive commanded cycles before a stopped reply means the servo reset
 /// (a command takes effect after its own cycle's reply).
 const ACTIVE_AFTER_CYCLES: u32 = 3;
@@ -224,6 +229,8 @@ pub struct Controller {
     faulted: [bool; SERVOS],
     commanded_cycles: [u32; SERVOS],
     seen_active: [bool; SERVOS],
+    /// Cycles in a row each servo's own supply read as a brown-out.
+    supply_low_cycles: [u8; SERVOS],
     // plan
     posture_goal: Pose,
     posture: Pose,
@@ -336,6 +343,7 @@ impl Controller {
             tracking_since: [None; SERVOS],
             commanded_cycles: [0; SERVOS],
             seen_active: [false; SERVOS],
+            supply_low_cycles: [0; SERVOS],
             posture_goal: Pose::default(),
             posture: Pose::default(),
             height_correction_m: 0.0,
@@ -562,26 +570,36 @@ impl Controller {
         self.battery_rule(input)
     }
 
-    fn battery_rule(&self, input: &CycleInput) -> Option<FaultCause> {
+    fn battery_rule(&mut self, input: &CycleInput) -> Option<FaultCause> {
         let sf = &self.p.safety;
         let v_min = sf.min_cell_v * sf.battery_cells as f64;
-        // one servo low while the others are not: its own supply, not the battery's sag
-        let reading = |i: usize| input.servos[i].state.filter(|_| input.servos[i].fresh).map(|st| st.voltage_v).filter(|v| v.is_finite());
-        let (mut low, mut read, mut first) = (0, 0, None);
-        for i in 0..SERVOS {
-            if let Some(v) = reading(i) {
-                read += 1;
-                if v < v_min {
-                    low += 1;
-                    first = first.or(Some((i, v)));
-                }
+        // one servo far below the others while they are healthy: its own supply
+        // (a brown-out, its wiring), not the battery's sag, which they would all share
+        let mut v = [f64::NAN; SERVOS];
+        let mut sorted = [f64::INFINITY; SERVOS];
+        let mut n = 0;
+        for (i, s) in input.servos.iter().enumerate() {
+            if let Some(st) = s.state.filter(|_| s.fresh)
+                && st.voltage_v.is_finite()
+            {
+                v[i] = st.voltage_v;
+                sorted[n] = st.voltage_v;
+                n += 1;
             }
         }
-        if let Some((i, volts)) = first
-            && low <= read / 4
-        {
-            let e = self.p.map.entries()[i];
-            return Some(FaultCause::ServoSupply { servo: e.servo, can_id: e.can_id, volts, limit: v_min });
+        sorted[..n].sort_unstable_by(f64::total_cmp);
+        let median = if n > 0 { sorted[n / 2] } else { f64::NAN };
+        let mut cause = None;
+        for (i, cycles) in self.supply_low_cycles.iter_mut().enumerate() {
+            let low = median >= v_min && v[i] < v_min && v[i] < median - SUPPLY_BELOW_OTHERS_V;
+            *cycles = if low { cycles.saturating_add(1) } else { 0 };
+            if *cycles >= SUPPLY_LOW_CYCLES && cause.is_none() {
+                let e = self.p.map.entries()[i];
+                cause = Some(FaultCause::ServoSupply { servo: e.servo, can_id: e.can_id, volts: v[i], limit: v_min });
+            }
+        }
+        if cause.is_some() {
+            return cause;
         }
         if self.est.battery_v < v_min {
             return Some(FaultCause::Battery { volts: self.est.battery_v, limit: v_min });
@@ -862,31 +880,60 @@ impl Controller {
         let (cy, sy) = (yaw.cos(), yaw.sin());
         let xy = mf.xy() - nalgebra::Vector2::new(cy * mr.x - sy * mr.y, sy * mr.x + cy * mr.y);
         let lowest = mf.z + self.rest_height() + SIT_JOINT_FINISH_M;
-        let mut to = Pose { xyz: [xy.x, xy.y, lowest], rpy: [self.rest_rpy[0], self.rest_rpy[1], yaw] };
-        while to.xyz[2] < from.xyz[2] && !self.lowering_reaches(from, &to) {
-            to.xyz[2] += SIT_RAISE_STEP_M;
+        let to = Pose { xyz: [xy.x, xy.y, lowest], rpy: [self.rest_rpy[0], self.rest_rpy[1], yaw] };
+        if lowest >= from.xyz[2] {
+            // (already as low as the lowering goes: a sit early in the stand-up; the settle does the rest)
+            return *from;
         }
-        if to.xyz[2] >= from.xyz[2] {
-            // (nothing lower is reachable: the settle starts where it stands)
-            to.xyz = from.xyz;
+        if self.lowering_reaches(from, &to) {
+            return to;
         }
-        to
+        // the lowest end that is reachable, by bisection (a few IK sweeps, within one cycle):
+        // reach only shrinks with height here, where the legs fold
+        let at = |z: f64| Pose { xyz: [to.xyz[0], to.xyz[1], z], ..to };
+        let (mut lo, mut hi) = (lowest, from.xyz[2]);
+        if !self.lowering_reaches(from, &at(hi)) {
+            // (nothing lower is reachable: no foot-space lowering at all)
+            return *from;
+        }
+        while hi - lo > SIT_HEIGHT_TOLERANCE_M {
+            let mid = 0.5 * (lo + hi);
+            if self.lowering_reaches(from, &at(mid)) {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        at(hi)
     }
 
-    /// Every leg reaches its foot on the footprint, inside its bounds by
-    /// `SIT_BOUND_MARGIN_RAD`, along the straight foot-space path from `from` to `to`.
+    /// Every leg reaches its foot on the footprint along the straight
+    /// foot-space path from `from` to `to`, every joint inside its bounds by
+    /// `SIT_BOUND_MARGIN_RAD`, or (a joint that starts nearer its bound, as
+    /// early in the stand-up) no nearer than it starts.
     fn lowering_reaches(&self, from: &Pose, to: &Pose) -> bool {
-        (0..=SIT_PATH_SAMPLES).all(|k| {
-            let u = k as f64 / SIT_PATH_SAMPLES as f64;
+        let joints = |u: f64| -> Option<[Vector3<f64>; LEGS]> {
             let lerp = |a: &[f64; 3], b: &[f64; 3]| -> [f64; 3] { std::array::from_fn(|i| a[i] + u * (b[i] - a[i])) };
             let (xyz, rpy) = (Vector3::from(lerp(&from.xyz, &to.xyz)), lerp(&from.rpy, &to.rpy));
             let rt = rotation(&rpy).transpose();
-            (0..LEGS).all(|l| {
+            let mut q = [Vector3::zeros(); LEGS];
+            for (l, ql) in q.iter_mut().enumerate() {
                 let leg = &self.body.model.legs[l];
-                let Ok(q) = leg.ik(&(rt * (self.footprint[l] - xyz) - leg.shoulder)) else { return false };
-                (0..JOINTS_PER_LEG).all(|j| {
-                    let b = &self.p.bounds[l * JOINTS_PER_LEG + j];
-                    q[j] >= b.lower_rad + SIT_BOUND_MARGIN_RAD && q[j] <= b.upper_rad - SIT_BOUND_MARGIN_RAD
+                *ql = leg.ik(&(rt * (self.footprint[l] - xyz) - leg.shoulder)).ok()?;
+            }
+            Some(q)
+        };
+        let Some(q0) = joints(0.0) else { return false };
+        let margin: [[f64; 2]; SERVOS] = std::array::from_fn(|i| {
+            let b = &self.p.bounds[i];
+            let q = q0[i / JOINTS_PER_LEG][i % JOINTS_PER_LEG];
+            [SIT_BOUND_MARGIN_RAD.min(q - b.lower_rad), SIT_BOUND_MARGIN_RAD.min(b.upper_rad - q)]
+        });
+        (1..=SIT_PATH_SAMPLES).all(|k| {
+            joints(k as f64 / SIT_PATH_SAMPLES as f64).is_some_and(|q| {
+                (0..SERVOS).all(|i| {
+                    let (b, x) = (&self.p.bounds[i], q[i / JOINTS_PER_LEG][i % JOINTS_PER_LEG]);
+                    x >= b.lower_rad + margin[i][0] && x <= b.upper_rad - margin[i][1]
                 })
             })
         })
@@ -1260,9 +1307,12 @@ impl Controller {
     /// the chassis (standing's frame has the chassis over its origin).
     fn walking(&mut self, t: Nanos, dt: f64) -> Result<[Cmd; SERVOS], FaultCause> {
         let before = self.advance_posture(dt);
-        // measured: the estimate's velocity in the chassis frame, and the yaw rate
+        // measured: the estimate's velocity in the plan's heading frame (the chassis
+        // frame turned back by the posture's yaw: the plan walks the heading, the
+        // posture turns the chassis on top of it), and the yaw rate
         let vb = self.est.rot.transpose() * self.est.velocity;
-        let measured = [vb.x, vb.y, self.est.rate.z];
+        let (cy, sy) = (self.posture.rpy[2].cos(), self.posture.rpy[2].sin());
+        let measured = [cy * vb.x - sy * vb.y, sy * vb.x + cy * vb.y, self.est.rate.z];
         let Some(planner) = self.gait.as_mut() else {
             self.state = State::Standing;
             self.phase = Phase::Stand;

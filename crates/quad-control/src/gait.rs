@@ -143,6 +143,8 @@ pub struct Planner {
     pub heading: f64,
     /// The crawl's body shift, ground frame.
     shift: Vector2<f64>,
+    /// Stopped with the feet home: the shift it is going back from, and for how long, s.
+    shift_home: Option<(Vector2<f64>, f64)>,
     /// The rate-limited velocity (vx, vy in the chassis frame, yaw rate), and its target.
     pub velocity: [f64; 3],
     target: [f64; 3],
@@ -283,6 +285,7 @@ impl Planner {
             xy,
             heading,
             shift: Vector2::zeros(),
+            shift_home: None,
             velocity: [0.0; 3],
             target: [0.0; 3],
             pace: 1.0,
@@ -541,14 +544,23 @@ impl Planner {
         let all_down = self.swing.iter().all(Option::is_none);
         let mut done = false;
         if all_down && self.feet_home() {
-            // stopped with the feet home: the crawl's shift goes back over the body
-            let k = (dt / self.p.crawl_shift_s).min(1.0);
-            self.shift *= 1.0 - k;
-            if self.shift.norm() < 1e-3 {
+            // stopped with the feet home: the crawl's shift goes back over the
+            // body, a quintic over `crawl_shift_s` (its acceleration fed forward)
+            let (from, elapsed) = self.shift_home.get_or_insert((self.shift, 0.0));
+            let from = *from;
+            *elapsed += dt;
+            let t = (*elapsed / self.p.crawl_shift_s).min(1.0);
+            if from.norm() < 1e-3 || t >= 1.0 {
                 self.shift = Vector2::zeros();
+                self.shift_home = None;
                 done = true;
+            } else {
+                let (k, _) = quintic(t);
+                self.shift = from * (1.0 - k);
+                self.shift_accel = -(60.0 * t - 180.0 * t * t + 120.0 * t * t * t) / (self.p.crawl_shift_s * self.p.crawl_shift_s) * from;
             }
         } else {
+            self.shift_home = None;
             if self.next_gait.is_some() && self.velocity == self.target {
                 self.switch_walked_s += dt;
             }

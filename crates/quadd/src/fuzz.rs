@@ -103,6 +103,7 @@ pub(crate) struct Bounds {
     buses: Vec<u8>,
     /// The chassis origin's height resting on the ground, and standing, m.
     rest_height_m: f64,
+    stand_height_m: f64,
     fault_stop_s: f64,
     period_s: f64,
 }
@@ -130,12 +131,9 @@ impl Bounds {
             pitch_rad: st.max_pitch_rad,
             yaw_rad: st.max_yaw_rad,
             servos: params.map.entries().iter().map(|e| e.can_id).collect(),
-            buses: {
-                let mut b: Vec<u8> = params.map.entries().iter().map(|e| e.bus).collect();
-                b.dedup();
-                b
-            },
+            buses: params.map.buses(),
             rest_height_m: rest,
+            stand_height_m: st.height_m,
             fault_stop_s: params.safety.fault_stop_s,
             period_s: params.period_s,
         }
@@ -369,6 +367,12 @@ struct Watch<'a> {
     last_entry_t: f64,
     /// From when a fault or a fall is not a violation (an injection or an e-stop), s.
     waived_from: f64,
+    /// An injection came: nothing is scored after it. (An e-stop is waived only
+    /// until the robot, cleared, stands again.)
+    injected_any: bool,
+    cleared: bool,
+    /// Commands accepted, by name (the coverage of what really ran).
+    accepted: BTreeMap<&'static str, u64>,
     last_seq: u32,
     last_state: State,
     /// An accepted walk: its velocity and the window being scored (start, sums, cycles).
@@ -382,6 +386,7 @@ struct Watch<'a> {
     fault_entered: Option<f64>,
     violations: Vec<Violation>,
     windows_scored: u32,
+    fell: bool,
 }
 
 impl<'a> Watch<'a> {
@@ -392,6 +397,9 @@ impl<'a> Watch<'a> {
             next_entry: 0,
             last_entry_t: 0.0,
             waived_from: f64::INFINITY,
+            injected_any: false,
+            cleared: false,
+            accepted: BTreeMap::new(),
             last_seq: 0,
             last_state: State::Idle,
             walk: None,
@@ -402,6 +410,7 @@ impl<'a> Watch<'a> {
             fault_entered: None,
             violations: Vec::new(),
             windows_scored: 0,
+            fell: false,
         }
     }
 
@@ -427,18 +436,21 @@ impl<'a> Watch<'a> {
                 Action::Operator(Request::Estop) => self.waived_from = self.waived_from.min(e.t),
                 Action::ServoFault { kind, .. } => {
                     self.waived_from = self.waived_from.min(e.t);
+                    self.injected_any = true;
                     if kind != ServoFaultKind::Stuck && commanded && self.injected.is_none() {
                         self.injected = Some((e.t, if kind == ServoFaultKind::Brownout { "brownout" } else { "servo" }));
                     }
                 }
                 Action::BusError { persistent, .. } => {
                     self.waived_from = self.waived_from.min(e.t);
+                    self.injected_any = true;
                     if persistent && commanded && self.injected.is_none() {
                         self.injected = Some((e.t, "bus error"));
                     }
                 }
                 Action::ImuLost => {
                     self.waived_from = self.waived_from.min(e.t);
+                    self.injected_any = true;
                     if commanded && self.injected.is_none() {
                         self.injected = Some((e.t, "imu lost"));
                     }
@@ -451,6 +463,7 @@ impl<'a> Watch<'a> {
         if rec.command_seq != self.last_seq && rec.command_seq == k.op.seq {
             self.last_seq = rec.command_seq;
             if rec.command_result == Some(CommandResult::Accepted) {
+                *self.accepted.entry(k.op.request.name()).or_default() += 1;
                 match k.op.request {
                     Request::Walk { velocity, .. } => self.walk = Some(velocity),
                     Request::Stop if self.last_state == State::Walking => {
@@ -462,6 +475,7 @@ impl<'a> Watch<'a> {
                         self.sit_at = Some(t);
                     }
                     Request::Estop | Request::Stop => self.walk = None,
+                    Request::Clear => self.cleared = true,
                     _ => {}
                 }
             }
@@ -470,7 +484,22 @@ impl<'a> Watch<'a> {
             self.walk = None;
             self.window = None;
         }
+        // an e-stop, cleared, and the robot standing again: scored again from here
+        if self.cleared && !self.injected_any && rec.state == State::Standing && self.waived_from.is_finite() {
+            self.waived_from = f64::INFINITY;
+            self.cleared = false;
+        }
         let waived = t >= self.waived_from;
+        // a fall (truth): on its feet, the chassis below half the standing height or tilted past 60°
+        if !self.fell && matches!(rec.state, State::Standing | State::Walking) {
+            let z = k.ground.height(&k.truth.chassis_position);
+            if z < 0.5 * self.b.stand_height_m || crate::run_cmd::tilt(k.truth, k.ground) > crate::run_cmd::FALLEN_TILT_RAD {
+                self.fell = true;
+                if !waived {
+                    self.violate("no fall", t, format!("the robot fell at {t:.2} s (simulator truth: chassis {z:.3} m up)"));
+                }
+            }
+        }
         if rec.state == State::Fault && self.last_state != State::Fault {
             self.fault_entered = Some(t);
             if !waived {
@@ -499,7 +528,9 @@ impl<'a> Watch<'a> {
         self.last_state = rec.state;
 
         let s = k.truth;
-        let yaw = s.chassis_attitude.euler_angles().2;
+        // the plan's heading frame: the chassis' yaw less the posture's (which turns it on top of the walk)
+        let posture_yaw = if rec.target_rpy_rad[2].is_finite() { rec.target_rpy_rad[2] } else { 0.0 };
+        let yaw = s.chassis_attitude.euler_angles().2 - posture_yaw;
         let (c, sn) = (yaw.cos(), yaw.sin());
         let v = &s.chassis_linvel;
         let heading_v = [c * v.x + sn * v.y, -sn * v.x + c * v.y, s.chassis_angvel.z];
@@ -538,8 +569,7 @@ impl<'a> Watch<'a> {
             self.stop_at = None;
             let speed = v.x.hypot(v.y);
             let down = s.feet.iter().filter(|f| f.in_contact).count();
-            // (the robot's own state, truth: a crawl's stop may still be moving its body back over the feet)
-            if !waived && !(matches!(rec.state, State::Standing | State::Walking) && speed < STILL_MPS && s.chassis_angvel.z.abs() < STILL_RAD_S && down == LEGS) {
+            if !waived && !(rec.state == State::Standing && speed < STILL_MPS && s.chassis_angvel.z.abs() < STILL_RAD_S && down == LEGS) {
                 self.violate(
                     "stop stands still on four feet",
                     t,
@@ -569,6 +599,7 @@ impl<'a> Watch<'a> {
 /// One sequence's verdict and what it covered.
 pub(crate) struct Outcome {
     pub(crate) violations: Vec<Violation>,
+    pub(crate) accepted: BTreeMap<&'static str, u64>,
     pub(crate) sim_s: f64,
     pub(crate) windows: u32,
 }
@@ -578,17 +609,10 @@ pub(crate) fn score(cfg: &RobotConfig, params: &ControlParams, model: &RobotMode
     let opts = RunOptions { config: None, scenario: None, lockstep: true, summary_json: None, quiet: true, log: None, log_options: Default::default(), gamepad: None };
     let mut watch = Watch::new(b, s);
     let (summary, _) = crate::run_cmd::play(cfg, params.clone(), model.clone(), s, &opts, &mut |k| watch.tick(k))?;
-    let waived_from = watch.waived_from;
-    if summary["fell"] == true {
-        let at = summary["fell_at"].as_f64().unwrap_or(f64::NAN);
-        if !(at >= waived_from) {
-            watch.violate("no fall", at, format!("the robot fell at {at:.2} s (simulator truth)"));
-        }
-    }
     if summary["limits_violated"].as_u64() != Some(0) {
         watch.violate("limits_violated = 0", f64::NAN, format!("{} frame(s) outside the limits; the first: {}", summary["limits_violated"], summary["first_violation"]));
     }
-    Ok(Outcome { violations: watch.violations, sim_s: summary["sim_seconds"].as_f64().unwrap_or(0.0), windows: watch.windows_scored })
+    Ok(Outcome { violations: watch.violations, accepted: watch.accepted, sim_s: summary["sim_seconds"].as_f64().unwrap_or(0.0), windows: watch.windows_scored })
 }
 
 /// A scenario as a file `quadd run --scenario` plays.
@@ -647,7 +671,6 @@ impl Coverage {
         for e in &s.entries {
             match e.action {
                 Action::Operator(q) => {
-                    self.add(format!("command {}", q.name()));
                     if last == Some(q) {
                         self.add("the same command twice".into());
                     }
@@ -785,11 +808,13 @@ pub fn run(opts: FuzzOptions) -> Result<(String, bool), String> {
                     }
                     // a failure shrunk where it failed (the first few: each shrink re-runs it)
                     let small = match &o {
-                        Ok(o) if !o.violations.is_empty() && shrunk.fetch_add(1, Ordering::Relaxed) < MAX_SHRUNK => {
-                            let runner = |c: &Scenario| score_one(c).map(|o| o.violations).unwrap_or_default();
-                            let v = o.violations.iter().find(|v| !opts.report_only.iter().any(|r| r == v.invariant)).unwrap_or(&o.violations[0]);
-                            Some(shrink(&runner, &s, v, SHRINK_RUNS))
-                        }
+                        Ok(o) => match o.violations.iter().find(|v| !opts.report_only.iter().any(|r| r == v.invariant)) {
+                            Some(v) if shrunk.fetch_add(1, Ordering::Relaxed) < MAX_SHRUNK => {
+                                let runner = |c: &Scenario| score_one(c).map(|o| o.violations).unwrap_or_default();
+                                Some(shrink(&runner, &s, v, SHRINK_RUNS))
+                            }
+                            _ => None,
+                        },
                         _ => None,
                     };
                     results.lock().unwrap_or_else(|p| p.into_inner()).push((i, seed, s, o, small));
@@ -807,6 +832,9 @@ pub fn run(opts: FuzzOptions) -> Result<(String, bool), String> {
         cov.sequence(s);
         match o {
             Ok(o) => {
+                for (name, n) in &o.accepted {
+                    *cov.counts.entry(format!("command {name} (accepted)")).or_default() += n;
+                }
                 sim_s += o.sim_s;
                 windows += o.windows as u64;
                 for v in &o.violations {
@@ -825,7 +853,14 @@ pub fn run(opts: FuzzOptions) -> Result<(String, bool), String> {
     let exe = std::env::current_exe().map_or_else(|_| "quadd".into(), |p| p.display().to_string());
     let mut written = Vec::new();
     for (seed, n0, v, small) in &failed {
-        let Some(small) = small else { continue };
+        let (small, v) = match small {
+            Some(c) => {
+                // (what the shrunk sequence itself breaks: the same invariant, perhaps at another time)
+                let again = score_one(c).ok().and_then(|o| o.violations.into_iter().find(|x| x.invariant == v.invariant));
+                (c, again.unwrap_or_else(|| v.clone()))
+            }
+            None => (&results.iter().find(|r| r.1 == *seed).expect("a failed sequence ran").2, v.clone()),
+        };
         let file = opts.out.join(format!("fuzz-{seed:016x}.toml"));
         let head = format!(
             "# quadd fuzz: seed {seed:#018x} broke \"{}\" at {:.2} s: {}\n# replay: {exe} run --sim --lockstep --scenario {}\n# score:  {exe} fuzz --check {}\n",

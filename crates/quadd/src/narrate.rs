@@ -63,6 +63,9 @@ pub(crate) fn say(quiet: bool, t: f64, what: &str) {
     }
 }
 
+/// A fall this soon after a push is the push's.
+const PUSH_FALL_WITHIN_S: f64 = 3.0;
+
 /// A run's summary in a few lines a person reads: how far it walked, how fast,
 /// the pushes it took, falls, faults, frames outside the limits (the simulator's
 /// truth; on hardware, what the controller saw).
@@ -73,7 +76,8 @@ pub(crate) fn run_summary(summary: &Value) -> String {
     let peak = segs.iter().filter_map(|s| s["peak_speed_mps"].as_f64()).fold(0.0, f64::max);
     let fell_at = summary["fell_at"].as_f64();
     let pushes: Vec<f64> = segs.iter().filter(|s| s["entry"].get("push").is_some()).filter_map(|s| s["t0"].as_f64()).collect();
-    let survived = pushes.iter().filter(|&&t| fell_at.is_none_or(|f| f < t)).count();
+    // (a push not survived: the robot fell within a few seconds of it)
+    let survived = pushes.iter().filter(|&&t| fell_at.is_none_or(|f| !(t..=t + PUSH_FALL_WITHIN_S).contains(&f))).count();
     let faults = summary["faults"].as_array().map_or(0, Vec::len);
     let mut out = String::new();
     let _ = writeln!(out, "summary:");
