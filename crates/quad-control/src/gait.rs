@@ -165,6 +165,10 @@ pub struct Planner {
     swing: [Option<Swing>; LEGS],
     /// A foot that reached its planned footfall: time left to check that the ground is there, s.
     verify_s: [f64; LEGS],
+    /// Stopping: the foot's last footfall was planned at its neutral point (it
+    /// stands where it was found, which the servos' lag may put a centimetre or
+    /// two off: stepping again would land it there again).
+    landed_home: [bool; LEGS],
     /// Diagonal pairs (trot): the legs with `pair[l] == 0` swing first.
     pair: [u8; LEGS],
     /// A pair whose turn came while the other was still in the air.
@@ -298,6 +302,7 @@ impl Planner {
             neutral,
             swing: [None; LEGS],
             verify_s: [0.0; LEGS],
+            landed_home: [false; LEGS],
             pair,
             pending: [false; 2],
             fresh: true,
@@ -421,15 +426,19 @@ impl Planner {
     fn lift(&mut self, l: usize, duration: f64) {
         self.swing[l] = Some(Swing { from: self.feet[l], elapsed: 0.0, duration, last: self.feet[l], probe: None, probe_m: 0.0 });
         self.verify_s[l] = 0.0;
+        self.landed_home[l] = false;
         self.lift_offs += 1;
     }
 
-    /// Stopping, nothing moving, every foot down within the stop tolerance of its neutral point.
+    /// Stopping, nothing moving, every foot down within the stop tolerance of
+    /// its neutral point, or put down where a footfall planned there found the ground.
     fn feet_home(&self) -> bool {
-        let r = rot2(self.heading);
-        self.stopping
-            && self.velocity.iter().all(|v| v.abs() < 1e-6)
-            && (0..LEGS).all(|l| self.swing[l].is_none() && (self.feet[l].xy() - (self.xy + r * self.neutral[l].xy())).norm() <= self.p.stop_tolerance_m)
+        self.stopping && self.velocity.iter().all(|v| v.abs() < 1e-6) && (0..LEGS).all(|l| self.swing[l].is_none() && (self.landed_home[l] || self.near_home(l, self.feet[l].xy())))
+    }
+
+    /// `p` is within the stop tolerance of leg `l`'s neutral point.
+    fn near_home(&self, l: usize, p: Vector2<f64>) -> bool {
+        (p - (self.xy + rot2(self.heading) * self.neutral[l].xy())).norm() <= self.p.stop_tolerance_m
     }
 
     /// A foot lands at `at`: it stands there; counted early or late against the planned footfall's height.
@@ -534,6 +543,7 @@ impl Planner {
                 self.verify_s[l] = p.touchdown_verify_s;
             } else if s.elapsed >= s.duration - 1e-9 {
                 // (a tolerance: a swing of n periods ends on its n-th cycle despite rounding)
+                self.landed_home[l] = self.stopping && self.velocity.iter().all(|v| v.abs() < 1e-6) && self.near_home(l, planned.xy());
                 self.feet[l] = planned;
                 self.swing[l] = None;
                 self.verify_s[l] = p.touchdown_verify_s;
@@ -667,12 +677,12 @@ impl Planner {
                 // (no allocation: the cycle allocates nothing)
                 let mut needs = [false; LEGS];
                 for (l, n) in needs.iter_mut().enumerate() {
-                    *n = Some(l) != self.last_crawl_leg && lag(l) > self.p.stop_tolerance_m;
+                    *n = Some(l) != self.last_crawl_leg && lag(l) > self.p.stop_tolerance_m && !self.landed_home[l];
                 }
                 if !needs.contains(&true) {
                     // only the leg that just stepped lags (a stop's last step): it steps again
                     for (l, n) in needs.iter_mut().enumerate() {
-                        *n = lag(l) > self.p.stop_tolerance_m;
+                        *n = lag(l) > self.p.stop_tolerance_m && !self.landed_home[l];
                     }
                 }
                 for l in (0..LEGS).filter(|&l| needs[l]) {
