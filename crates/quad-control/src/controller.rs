@@ -49,6 +49,13 @@ const SIT_SETTLE_S: f64 = 0.4;
 const FRICTION_FOR_SHARING: f64 = 0.6;
 /// The sit-down's foot-space part ends this far above the resting height, m.
 const SIT_JOINT_FINISH_M: f64 = 0.01;
+/// Walking postures leave every leg this much room around its neutral point, m
+/// (a trot's footfalls land within half its stance × the speed of it; a crawl's
+/// long stance puts them further, and its body shifts over each triangle), ...
+const WALK_ROOM_TROT_M: f64 = 0.06;
+const WALK_ROOM_CRAWL_M: f64 = 0.16;
+/// ... with every joint this far inside its bounds, rad.
+const WALK_BOUND_MARGIN_RAD: f64 = 0.02;
 /// The sit-down's foot-space path keeps every joint this far inside its bounds, rad.
 const SIT_BOUND_MARGIN_RAD: f64 = 0.01;
 /// Where the feet stand too close for the lowest sit height, the reachable one is found to this, m.
@@ -746,6 +753,12 @@ impl Controller {
                 check("roll_rad", pr.roll_rad, -st.max_roll_rad, st.max_roll_rad)?;
                 check("pitch_rad", pr.pitch_rad, -st.max_pitch_rad, st.max_pitch_rad)?;
                 check("yaw_rad", pr.yaw_rad, -st.max_yaw_rad, st.max_yaw_rad)?;
+                if let (State::Walking, Some(gait)) = (self.state, self.gait.as_ref().map(Planner::gait)) {
+                    let mut goal = self.posture_goal;
+                    goal.xyz[2] = pr.height_m.unwrap_or(goal.xyz[2]);
+                    goal.rpy = [pr.roll_rad.unwrap_or(goal.rpy[0]), pr.pitch_rad.unwrap_or(goal.rpy[1]), pr.yaw_rad.unwrap_or(goal.rpy[2])];
+                    self.walk_posture_check(&goal, gait)?;
+                }
                 let g = &mut self.posture_goal;
                 g.xyz[2] = pr.height_m.unwrap_or(g.xyz[2]);
                 g.rpy[0] = pr.roll_rad.unwrap_or(g.rpy[0]);
@@ -767,6 +780,7 @@ impl Controller {
                         return Err(Refusal::OutOfBounds { what: names[k], value: velocity[k], lower: -m[k], upper: m[k] });
                     }
                 }
+                self.walk_posture_check(&self.posture_goal, gait)?;
                 self.after_walk = AfterWalk::Stand;
                 match self.gait.as_mut() {
                     Some(g) if self.state == State::Walking => g.command(gait, velocity),
@@ -775,6 +789,9 @@ impl Controller {
                         // the planner's ground frame is the standing one: the chassis over the origin
                         let xy = nalgebra::Vector2::new(self.posture.xyz[0], self.posture.xyz[1]);
                         let mut g = Planner::new(self.p.walk, gait, self.footprint, xy, 0.0);
+                        // (the centre of mass in the heading frame: the chassis frame turned by the posture's yaw)
+                        let (cy, sy) = (self.posture.rpy[2].cos(), self.posture.rpy[2].sin());
+                        g.centre_neutral_on(nalgebra::Vector2::new(cy * self.com.x - sy * self.com.y, sy * self.com.x + cy * self.com.y));
                         g.command(gait, velocity);
                         self.gait = Some(g);
                         self.terrain_z_m = 0.0;
@@ -829,6 +846,61 @@ impl Controller {
         self.posture = from;
         self.height_correction_m = 0.0;
         self.phase = Phase::FootMove { t0: t, duration: self.p.stand.stand_up_s, from, to, stage: 0 };
+    }
+
+    /// Walking at posture `goal` leaves every leg room to step: its foot
+    /// reaches, every joint `WALK_BOUND_MARGIN_RAD` inside its bounds, its
+    /// neutral point and the gait's room around it, on the ground and at a
+    /// swing's top (`step_height_m` up). A high chassis
+    /// turned far about its vertical (both inside the standing bounds) leaves a
+    /// hind leg none: refused while walking, with the highest height that does.
+    fn walk_posture_check(&self, goal: &Pose, gait: Gait) -> Result<(), Refusal> {
+        let neutral = match (&self.gait, self.state) {
+            (Some(g), State::Walking) => g.neutral_points(),
+            _ => self.footprint.map(|f| f - Vector3::new(self.posture.xyz[0], self.posture.xyz[1], 0.0)),
+        };
+        let ground = neutral.iter().map(|n| n.z).sum::<f64>() / LEGS as f64;
+        let reaches = |height: f64| {
+            let rt = rotation(&goal.rpy).transpose();
+            let c = Vector3::new(0.0, 0.0, ground + height);
+            let r = match gait {
+                Gait::Trot => WALK_ROOM_TROT_M,
+                Gait::Crawl => WALK_ROOM_CRAWL_M,
+            };
+            (0..LEGS).all(|l| {
+                let leg = &self.body.model.legs[l];
+                // on the ground, and at a swing's top
+                let lift = self.p.walk.step_height_m;
+                [(0.0, 0.0, 0.0), (r, 0.0, 0.0), (-r, 0.0, 0.0), (0.0, r, 0.0), (0.0, -r, 0.0), (0.0, 0.0, lift), (r, 0.0, lift), (-r, 0.0, lift), (0.0, r, lift), (0.0, -r, lift)].iter().all(
+                    |&(dx, dy, dz)| {
+                        let p = neutral[l] + Vector3::new(dx, dy, dz);
+                        leg.ik(&(rt * (p - c) - leg.shoulder)).is_ok_and(|q| {
+                            (0..JOINTS_PER_LEG).all(|j| {
+                                let b = &self.p.bounds[l * JOINTS_PER_LEG + j];
+                                q[j] >= b.lower_rad + WALK_BOUND_MARGIN_RAD && q[j] <= b.upper_rad - WALK_BOUND_MARGIN_RAD
+                            })
+                        })
+                    },
+                )
+            })
+        };
+        if reaches(goal.xyz[2]) {
+            return Ok(());
+        }
+        let [lo, _] = self.p.stand.height_range_m;
+        if !reaches(lo) {
+            return Err(Refusal::OutOfBounds { what: "yaw_rad (walking at this roll and pitch: the legs' room to step, at any height)", value: goal.rpy[2], lower: 0.0, upper: 0.0 });
+        }
+        let (mut ok, mut bad) = (lo, goal.xyz[2]);
+        while bad - ok > 1e-3 {
+            let mid = 0.5 * (ok + bad);
+            if reaches(mid) {
+                ok = mid;
+            } else {
+                bad = mid;
+            }
+        }
+        Err(Refusal::OutOfBounds { what: "height_m (walking at this attitude: the legs' room to step)", value: goal.xyz[2], lower: lo, upper: ok })
     }
 
     /// The sit-down from standing (or from half-way up): the chassis lowered in

@@ -162,6 +162,8 @@ pub struct Planner {
     feet: [Vector3<f64>; LEGS],
     /// Each foot's neutral point: relative to the chassis origin, in the heading frame.
     neutral: [Vector3<f64>; LEGS],
+    /// Trotting, the neutral points are moved by this (heading frame), m.
+    trot_offset: Vector2<f64>,
     swing: [Option<Swing>; LEGS],
     /// A foot that reached its planned footfall: time left to check that the ground is there, s.
     verify_s: [f64; LEGS],
@@ -300,6 +302,7 @@ impl Planner {
             stopping: false,
             feet,
             neutral,
+            trot_offset: Vector2::zeros(),
             swing: [None; LEGS],
             verify_s: [0.0; LEGS],
             landed_home: [false; LEGS],
@@ -310,6 +313,31 @@ impl Planner {
             touchdowns_early: 0,
             touchdowns_late: 0,
             ground_not_found: 0,
+        }
+    }
+
+    /// Trotting, the neutral points move (all together) so that their centroid
+    /// lies under `com`, the centre of mass relative to the chassis origin in the
+    /// heading frame: a trot's diagonal support lines cross under it, so no
+    /// stance tips the body towards where the centre of mass overhangs (the
+    /// resting footprint the stand-up keeps lies behind the hips; on it a trot
+    /// drifted forward, +0.07 m/s walking sideways). The feet walk there in their
+    /// first steps. A crawl keeps them (its shifts carry the centre of mass over
+    /// each support triangle; moved, its shifted body left a foot out of reach).
+    pub fn centre_neutral_on(&mut self, com: Vector2<f64>) {
+        if !com.iter().all(|v| v.is_finite()) {
+            return;
+        }
+        let centroid = self.neutral.iter().map(|n| n.xy()).sum::<Vector2<f64>>() / LEGS as f64;
+        self.trot_offset = com - centroid;
+    }
+
+    /// Leg `l`'s neutral point in the gait walked now.
+    fn neutral(&self, l: usize) -> Vector3<f64> {
+        let n = self.neutral[l];
+        match self.gait {
+            Gait::Trot => Vector3::new(n.x + self.trot_offset.x, n.y + self.trot_offset.y, n.z),
+            Gait::Crawl => n,
         }
     }
 
@@ -365,6 +393,11 @@ impl Planner {
         std::array::from_fn(|l| self.swing[l].is_none() && self.verify_s[l] <= 0.0)
     }
 
+    /// The neutral points of the gait walked now (relative to the chassis origin, heading frame).
+    pub fn neutral_points(&self) -> [Vector3<f64>; LEGS] {
+        std::array::from_fn(|l| self.neutral(l))
+    }
+
     pub fn feet(&self) -> [Vector3<f64>; LEGS] {
         self.feet
     }
@@ -383,7 +416,7 @@ impl Planner {
         let r = rot2(self.heading);
         let heading_td = self.heading + v[2] * remaining;
         let xy_td = self.xy + r * Vector2::new(v[0], v[1]) * remaining;
-        let n = self.neutral[l];
+        let n = self.neutral(l);
         let hip_td = xy_td + rot2(heading_td) * n.xy();
         // the hip's velocity: the chassis' plus the yaw rate's at the hip
         let rn = rot2(heading_td) * n.xy();
@@ -438,7 +471,7 @@ impl Planner {
 
     /// `p` is within the stop tolerance of leg `l`'s neutral point.
     fn near_home(&self, l: usize, p: Vector2<f64>) -> bool {
-        (p - (self.xy + rot2(self.heading) * self.neutral[l].xy())).norm() <= self.p.stop_tolerance_m
+        (p - (self.xy + rot2(self.heading) * self.neutral(l).xy())).norm() <= self.p.stop_tolerance_m
     }
 
     /// A foot lands at `at`: it stands there; counted early or late against the planned footfall's height.

@@ -351,10 +351,10 @@ fn walking_from_standing_its_guards_and_a_stop_that_stands_again() {
     // a trot: feet lift off, two at a time, and every command is finite
     assert!(out.record.lift_offs >= 6, "{}", out.record.lift_offs);
     assert!(out.record.q_cmd_rad.iter().all(|q| q.is_finite()));
-    // sitting down needs a stop first
+    // a sit while walking is accepted: the walk stops first; a `stop` after it withdraws the sit (it stands)
     p.command(Request::Sit);
     let out = p.cycle(&mut c);
-    assert!(matches!(result(&out), CommandResult::Refused(_)) && out.record.state == State::Walking);
+    assert!(result(&out) == CommandResult::Accepted && out.record.state == State::Walking);
     p.command(Request::Stop);
     assert_eq!(result(&p.cycle(&mut c)), CommandResult::Accepted);
     let out = p.until(&mut c, State::Standing, 3.0);
