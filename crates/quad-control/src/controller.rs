@@ -49,11 +49,21 @@ const SIT_SETTLE_S: f64 = 0.4;
 const FRICTION_FOR_SHARING: f64 = 0.6;
 /// The sit-down's foot-space part ends this far above the resting height, m.
 const SIT_JOINT_FINISH_M: f64 = 0.01;
-/// Walking postures leave every leg this much room around its neutral point, m
-/// (a trot's footfalls land within half its stance × the speed of it; a crawl's
-/// long stance puts them further, and its body shifts over each triangle), ...
-const WALK_ROOM_TROT_M: f64 = 0.06;
-const WALK_ROOM_CRAWL_M: f64 = 0.16;
+/// A crawl whose measured velocity is this far off the plan's has been pushed, m/s: it trots ...
+const CRAWL_PUSHED_MPS: f64 = 0.2;
+/// ... until it has been within this of the plan for this long, m/s and s, then crawls again.
+const CRAWL_RECOVERED_MPS: f64 = 0.05;
+const CRAWL_RECOVERED_S: f64 = 1.0;
+/// Walking postures leave every leg this much room around its neutral point
+/// (heading frame x and y), m (a trot's footfalls land within half its stance
+/// × the speed of it; more room refuses a crawl on a 5° slope), ...
+const WALK_ROOM_TROT_M: [f64; 2] = [0.06, 0.06];
+const WALK_ROOM_CRAWL_M: [f64; 2] = [0.06, 0.06];
+/// ... and a crawl's posture turns the chassis at most this far from its
+/// heading, rad: its body shifts and long steps are planned in the heading
+/// frame, and a chassis turned 0.16 rad at 0.284 m put a hind foot out of reach
+/// crawling sideways.
+const CRAWL_MAX_POSTURE_YAW_RAD: f64 = 0.1;
 /// ... with every joint this far inside its bounds, rad.
 const WALK_BOUND_MARGIN_RAD: f64 = 0.02;
 /// The sit-down's foot-space path keeps every joint this far inside its bounds, rad.
@@ -273,6 +283,10 @@ pub struct Controller {
     terrain_z_m: f64,
     /// Walking: the chassis origin's height as last commanded (ground frame), m.
     walk_chassis_z_m: f64,
+    /// Walking: a pushed crawl trotting until it recovers; how long it has been calm, s.
+    push_trot_s: Option<f64>,
+    /// Walking: the chassis' planned velocity last cycle (heading frame, the crawl's shift included), m/s.
+    walk_plan_velocity: [f64; 2],
     /// Walking: the IMU's yaw less the plan's heading at the walk's first IMU sample, rad (NaN: none yet).
     walk_yaw_offset_rad: f64,
     // counters
@@ -374,6 +388,8 @@ impl Controller {
             terrain_z_m: 0.0,
             walk_chassis_z_m: f64::NAN,
             walk_yaw_offset_rad: f64::NAN,
+            push_trot_s: None,
+            walk_plan_velocity: [0.0; 2],
             limit_code: [0; SERVOS],
             limit_code_cycles: 0,
             bus_errors: 0,
@@ -782,6 +798,11 @@ impl Controller {
                 }
                 self.walk_posture_check(&self.posture_goal, gait)?;
                 self.after_walk = AfterWalk::Stand;
+                // (the operator's gait, whatever a pushed crawl was doing)
+                self.push_trot_s = None;
+                if let Some(g) = self.gait.as_mut() {
+                    g.set_placement_gain(self.p.walk.placement_gain_s);
+                }
                 match self.gait.as_mut() {
                     Some(g) if self.state == State::Walking => g.command(gait, velocity),
                     _ => {
@@ -798,6 +819,8 @@ impl Controller {
                         self.walk_chassis_z_m = self.commanded_pose().xyz[2];
                         // (set by the walk's first IMU sample)
                         self.walk_yaw_offset_rad = f64::NAN;
+                        self.push_trot_s = None;
+                        self.walk_plan_velocity = [0.0; 2];
                         self.state = State::Walking;
                         self.phase = Phase::Walk;
                     }
@@ -855,6 +878,10 @@ impl Controller {
     /// turned far about its vertical (both inside the standing bounds) leaves a
     /// hind leg none: refused while walking, with the highest height that does.
     fn walk_posture_check(&self, goal: &Pose, gait: Gait) -> Result<(), Refusal> {
+        let y = CRAWL_MAX_POSTURE_YAW_RAD;
+        if gait == Gait::Crawl && goal.rpy[2].abs() > y {
+            return Err(Refusal::OutOfBounds { what: "yaw_rad (crawling)", value: goal.rpy[2], lower: -y, upper: y });
+        }
         let neutral = match (&self.gait, self.state) {
             (Some(g), State::Walking) => g.neutral_points(),
             _ => self.footprint.map(|f| f - Vector3::new(self.posture.xyz[0], self.posture.xyz[1], 0.0)),
@@ -863,7 +890,7 @@ impl Controller {
         let reaches = |height: f64| {
             let rt = rotation(&goal.rpy).transpose();
             let c = Vector3::new(0.0, 0.0, ground + height);
-            let r = match gait {
+            let [rx, ry] = match gait {
                 Gait::Trot => WALK_ROOM_TROT_M,
                 Gait::Crawl => WALK_ROOM_CRAWL_M,
             };
@@ -871,7 +898,7 @@ impl Controller {
                 let leg = &self.body.model.legs[l];
                 // on the ground, and at a swing's top
                 let lift = self.p.walk.step_height_m;
-                [(0.0, 0.0, 0.0), (r, 0.0, 0.0), (-r, 0.0, 0.0), (0.0, r, 0.0), (0.0, -r, 0.0), (0.0, 0.0, lift), (r, 0.0, lift), (-r, 0.0, lift), (0.0, r, lift), (0.0, -r, lift)].iter().all(
+                [(0.0, 0.0, 0.0), (rx, 0.0, 0.0), (-rx, 0.0, 0.0), (0.0, ry, 0.0), (0.0, -ry, 0.0), (0.0, 0.0, lift), (rx, 0.0, lift), (-rx, 0.0, lift), (0.0, ry, lift), (0.0, -ry, lift)].iter().all(
                     |&(dx, dy, dz)| {
                         let p = neutral[l] + Vector3::new(dx, dy, dz);
                         leg.ik(&(rt * (p - c) - leg.shoulder)).is_ok_and(|q| {
@@ -1426,7 +1453,36 @@ impl Controller {
                 planner.steer_rad_s = (-HEADING_HOLD_PER_S * err).clamp(-HEADING_HOLD_MAX_RAD_S, HEADING_HOLD_MAX_RAD_S);
             }
         }
+        // a crawl is static: pushed (the measured velocity far off the plan's),
+        // it trots at the same command until it has recovered, then crawls again
+        // (against last cycle's plan, the crawl's body shift included: a shift is no push)
+        let off = (measured[0] - self.walk_plan_velocity[0]).hypot(measured[1] - self.walk_plan_velocity[1]);
+        if !planner.stopping() {
+            match self.push_trot_s {
+                None if planner.gait() == Gait::Crawl && planner.next_gait().is_none() && off > CRAWL_PUSHED_MPS => {
+                    planner.command(Gait::Trot, planner.target());
+                    // (the capture point's time constant, √(h/g): footfalls that catch the push)
+                    let h = if self.est.height_m.is_finite() { self.est.height_m } else { self.posture.xyz[2] };
+                    planner.set_placement_gain(self.p.walk.placement_gain_s.max((h.max(0.0) / self.p.gravity_mps2).sqrt()));
+                    self.push_trot_s = Some(0.0);
+                }
+                Some(calm) if off < CRAWL_RECOVERED_MPS => {
+                    let calm = calm + dt;
+                    self.push_trot_s = Some(calm);
+                    if calm >= CRAWL_RECOVERED_S {
+                        planner.set_placement_gain(self.p.walk.placement_gain_s);
+                        planner.command(Gait::Crawl, planner.target());
+                        self.push_trot_s = None;
+                    }
+                }
+                Some(_) => self.push_trot_s = Some(0.0),
+                None => {}
+            }
+        }
         let out = planner.step(dt, measured, self.com.xy(), &sense);
+        let (ch, sh) = (out.heading.cos(), out.heading.sin());
+        let [vx, vy, _] = out.velocity_world;
+        self.walk_plan_velocity = [ch * vx + sh * vy, -sh * vx + ch * vy];
         self.lift_offs += planner.lift_offs - counts.0;
         self.touchdowns_early += planner.touchdowns_early - counts.1;
         self.touchdowns_late += planner.touchdowns_late - counts.2;

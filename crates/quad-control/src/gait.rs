@@ -54,9 +54,14 @@
 //! next swing (crawl) waiting; in the shipped trot a pair lands as the other
 //! lifts, so a foot found over a hole probes while the other pair is in the air.
 //!
+//! **Neutral points** are where the feet stood when the walk began; trotting,
+//! they move together half-way to having their centroid under the centre of
+//! mass (the diagonal support lines then cross nearer under it).
+//!
 //! A `stop` brings the velocity to zero at the configured deceleration and
 //! steps on until every foot is within `stop_tolerance_m` of its neutral
-//! point; the planner then says it is done, with all four feet down.
+//! point, or stands where a footfall planned there (at zero velocity) found the
+//! ground; the planner then says it is done, with all four feet down.
 
 use nalgebra::{Vector2, Vector3};
 use quad_config::{LEGS, Walk};
@@ -113,6 +118,11 @@ const MAX_GROUND_SLOPE: f64 = 0.364;
 
 /// Footholds off their least-squares plane by more than this (rms), m, span no slope.
 const GROUND_PLANE_FIT_M: f64 = 0.005;
+
+/// How much of the way from under the feet' centroid to under the centre of
+/// mass a trot's neutral points move (1: all the way; measured: a forward trot
+/// then starts slow, 0.21 of 0.3 m/s over its first 3 s, a backward one fast).
+const TROT_CENTRING: f64 = 0.5;
 
 /// The crawl's body pauses (and resumes) over this long, s, while a foot probes for the ground.
 const CRAWL_HOLD_S: f64 = 0.1;
@@ -329,7 +339,7 @@ impl Planner {
             return;
         }
         let centroid = self.neutral.iter().map(|n| n.xy()).sum::<Vector2<f64>>() / LEGS as f64;
-        self.trot_offset = com - centroid;
+        self.trot_offset = TROT_CENTRING * (com - centroid);
     }
 
     /// Leg `l`'s neutral point in the gait walked now.
@@ -339,6 +349,23 @@ impl Planner {
             Gait::Trot => Vector3::new(n.x + self.trot_offset.x, n.y + self.trot_offset.y, n.z),
             Gait::Crawl => n,
         }
+    }
+
+    /// The velocity commanded (vx, vy in the heading frame, yaw rate), before the rate limit.
+    pub fn target(&self) -> [f64; 3] {
+        self.target
+    }
+
+    /// Foot placement's velocity feedback, s (`walk.placement_gain_s` unless changed).
+    pub fn set_placement_gain(&mut self, gain_s: f64) {
+        if gain_s.is_finite() && gain_s >= 0.0 {
+            self.p.placement_gain_s = gain_s;
+        }
+    }
+
+    /// The gait asked for and not yet taken, if any.
+    pub fn next_gait(&self) -> Option<Gait> {
+        self.next_gait
     }
 
     pub fn gait(&self) -> Gait {

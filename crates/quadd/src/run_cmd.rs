@@ -108,6 +108,8 @@ pub(crate) struct Segment {
     /// Walking: the chassis' horizontal path length (truth), m, and its fastest horizontal speed, m/s.
     path_m: f64,
     peak_speed_mps: f64,
+    /// The chassis' fastest fall (truth: its most negative vertical speed), m/s.
+    min_vz_mps: f64,
     est_height_err: Option<f64>,
     est_vel_err: Option<f64>,
     state_end: State,
@@ -152,6 +154,7 @@ impl Segment {
             max_joint_rate: 0.0,
             path_m: 0.0,
             peak_speed_mps: 0.0,
+            min_vz_mps: 0.0,
             est_height_err: None,
             est_vel_err: None,
             state_end: State::Idle,
@@ -180,6 +183,7 @@ impl Segment {
         }
         self.yaw_change += d;
         self.last_yaw = p[5];
+        self.min_vz_mps = self.min_vz_mps.min(s.chassis_linvel.z);
         if rec.state == State::Walking {
             self.path_m += (p[0] - self.truth_end[0]).hypot(p[1] - self.truth_end[1]);
             self.peak_speed_mps = self.peak_speed_mps.max(s.chassis_linvel.x.hypot(s.chassis_linvel.y));
@@ -238,6 +242,7 @@ impl Segment {
             "max_joint_rate_rad_s": self.max_joint_rate,
             "path_m": self.path_m,
             "peak_speed_mps": self.peak_speed_mps,
+            "min_vz_mps": self.min_vz_mps,
             "touchdowns_early": self.touchdowns_end[0] - self.touchdowns_start[0],
             "touchdowns_late": self.touchdowns_end[1] - self.touchdowns_start[1],
             "ground_not_found": self.touchdowns_end[2] - self.touchdowns_start[2],
