@@ -576,7 +576,8 @@ impl<'a> Watch<'a> {
             self.stop_at = None;
             let speed = v.x.hypot(v.y);
             let down = s.feet.iter().filter(|f| f.in_contact).count();
-            if !waived && !(rec.state == State::Standing && speed < STILL_MPS && s.chassis_angvel.z.abs() < STILL_RAD_S && down == LEGS) {
+            let still = rec.state == State::Standing && speed < STILL_MPS && s.chassis_angvel.z.abs() < STILL_RAD_S && down == LEGS;
+            if !waived && !still {
                 self.violate(
                     "stop stands still on four feet",
                     t,
@@ -592,7 +593,8 @@ impl<'a> Watch<'a> {
             let z = k.ground.height(&s.chassis_position);
             let stopped = k.commands.iter().all(|c| matches!(c, quad_can::ServoCommand::Stop));
             let speed = s.chassis_linvel.norm();
-            if !waived && !(rec.state == State::Idle && stopped && z <= self.b.rest_height_m + REST_ABOVE_M && speed < REST_MPS) {
+            let resting = rec.state == State::Idle && stopped && z <= self.b.rest_height_m + REST_ABOVE_M && speed < REST_MPS;
+            if !waived && !resting {
                 self.violate(
                     "sit ends resting, servos stopped",
                     t,
