@@ -769,7 +769,9 @@ impl Controller {
                 check("roll_rad", pr.roll_rad, -st.max_roll_rad, st.max_roll_rad)?;
                 check("pitch_rad", pr.pitch_rad, -st.max_pitch_rad, st.max_pitch_rad)?;
                 check("yaw_rad", pr.yaw_rad, -st.max_yaw_rad, st.max_yaw_rad)?;
-                if let (State::Walking, Some(gait)) = (self.state, self.gait.as_ref().map(Planner::gait)) {
+                // (the gait it will walk: one asked for and not yet taken, or a pushed crawl's own)
+                let walking_gait = self.gait.as_ref().map(|g| if self.push_trot_s.is_some() { Gait::Crawl } else { g.next_gait().unwrap_or(g.gait()) });
+                if let (State::Walking, Some(gait)) = (self.state, walking_gait) {
                     let mut goal = self.posture_goal;
                     goal.xyz[2] = pr.height_m.unwrap_or(goal.xyz[2]);
                     goal.rpy = [pr.roll_rad.unwrap_or(goal.rpy[0]), pr.pitch_rad.unwrap_or(goal.rpy[1]), pr.yaw_rad.unwrap_or(goal.rpy[2])];
@@ -798,13 +800,15 @@ impl Controller {
                 }
                 self.walk_posture_check(&self.posture_goal, gait)?;
                 self.after_walk = AfterWalk::Stand;
-                // (the operator's gait, whatever a pushed crawl was doing)
-                self.push_trot_s = None;
-                if let Some(g) = self.gait.as_mut() {
-                    g.set_placement_gain(self.p.walk.placement_gain_s);
-                }
                 match self.gait.as_mut() {
-                    Some(g) if self.state == State::Walking => g.command(gait, velocity),
+                    // a pushed crawl trotting to recover goes on trotting at the new velocity
+                    // (a stream's samples are walks too); any other gait asked for is the operator's
+                    Some(g) if self.state == State::Walking && self.push_trot_s.is_some() && gait == Gait::Crawl => g.command(Gait::Trot, velocity),
+                    Some(g) if self.state == State::Walking => {
+                        self.push_trot_s = None;
+                        g.set_placement_gain(self.p.walk.placement_gain_s);
+                        g.command(gait, velocity)
+                    }
                     _ => {
                         self.land_recovery_step();
                         // the planner's ground frame is the standing one: the chassis over the origin
@@ -1479,7 +1483,9 @@ impl Controller {
                 None => {}
             }
         }
-        let out = planner.step(dt, measured, self.com.xy(), &sense);
+        // (the centre of mass in the heading frame: the chassis frame turned by the posture's yaw)
+        let com = nalgebra::Vector2::new(cy * self.com.x - sy * self.com.y, sy * self.com.x + cy * self.com.y);
+        let out = planner.step(dt, measured, com, &sense);
         let (ch, sh) = (out.heading.cos(), out.heading.sin());
         let [vx, vy, _] = out.velocity_world;
         self.walk_plan_velocity = [ch * vx + sh * vy, -sh * vx + ch * vy];

@@ -376,6 +376,9 @@ impl Planner {
     pub fn command(&mut self, gait: Gait, velocity: [f64; 3]) {
         self.target = velocity;
         self.stopping = false;
+        // (walking on: no foot is home any more)
+        self.landed_home = [false; LEGS];
+        self.shift_home = None;
         if gait == self.gait {
             self.next_gait = None;
         } else if self.next_gait != Some(gait) {
@@ -601,6 +604,7 @@ impl Planner {
                 // sent); checked like any footfall: a foot on an edge may slide off it
                 self.land(l, Vector3::new(s.last.x, s.last.y, if known { sensed_z } else { s.last.z }), planned.z);
                 self.verify_s[l] = p.touchdown_verify_s;
+                self.landed_home[l] = self.stopping && self.velocity.iter().all(|v| v.abs() < 1e-6) && self.near_home(l, planned.xy());
             } else if s.elapsed >= s.duration - 1e-9 {
                 // (a tolerance: a swing of n periods ends on its n-th cycle despite rounding)
                 self.landed_home[l] = self.stopping && self.velocity.iter().all(|v| v.abs() < 1e-6) && self.near_home(l, planned.xy());

@@ -440,7 +440,11 @@ impl<'a> Watch<'a> {
             self.stop_at = None;
             self.sit_at = None;
             match e.action {
-                Action::Operator(Request::Estop) => self.waived_from = self.waived_from.min(e.t),
+                Action::Operator(Request::Estop) => {
+                    self.waived_from = self.waived_from.min(e.t);
+                    // (a `clear` before this e-stop ends nothing of it)
+                    self.cleared = false;
+                }
                 Action::ServoFault { kind, .. } => {
                     self.waived_from = self.waived_from.min(e.t);
                     self.injected_any = true;
@@ -498,9 +502,11 @@ impl<'a> Watch<'a> {
         }
         let waived = t >= self.waived_from;
         // a fall (truth): on its feet, the chassis below half the standing height or tilted past 60°
-        if !self.fell && matches!(rec.state, State::Standing | State::Walking) {
+        // (standing up or sitting down it is low by design: then tilt alone)
+        let rising = matches!(rec.state, State::StandingUp | State::SittingDown);
+        if !self.fell && (rising || matches!(rec.state, State::Standing | State::Walking)) {
             let z = k.ground.height(&k.truth.chassis_position);
-            if z < 0.5 * self.b.stand_height_m || crate::run_cmd::tilt(k.truth, k.ground) > crate::run_cmd::FALLEN_TILT_RAD {
+            if (!rising && z < 0.5 * self.b.stand_height_m) || crate::run_cmd::tilt(k.truth, k.ground) > crate::run_cmd::FALLEN_TILT_RAD {
                 self.fell = true;
                 if !waived {
                     self.violate("no fall", t, format!("the robot fell at {t:.2} s (simulator truth: chassis {z:.3} m up)"));
