@@ -124,6 +124,9 @@ const GROUND_PLANE_FIT_M: f64 = 0.005;
 /// then starts slow, 0.21 of 0.3 m/s over its first 3 s, a backward one fast).
 const TROT_CENTRING: f64 = 0.5;
 
+/// The share of `max_step_m` a crawl's speed limit gives its steps (the rest is its body shift's).
+const CRAWL_STEP_SHARE: f64 = 0.75;
+
 /// The crawl's body pauses (and resumes) over this long, s, while a foot probes for the ground.
 const CRAWL_HOLD_S: f64 = 0.1;
 
@@ -400,11 +403,14 @@ impl Planner {
     /// neutral point and stays on the ground for the stance time (half of it each
     /// side); for the yaw rate, at the neutral point farthest out (`reach_m`).
     pub fn speed_limits(p: &Walk, gait: Gait, reach_m: f64) -> [f64; 3] {
-        let stance = match gait {
-            Gait::Trot => p.trot_stance_s,
-            Gait::Crawl => 3.0 * (p.crawl_swing_s + p.crawl_shift_s) + p.crawl_shift_s,
+        let (stance, step) = match gait {
+            Gait::Trot => (p.trot_stance_s, p.max_step_m),
+            // (a crawl's body shifts over each triangle too, and the shift takes reach
+            // from the step: at 0.11-0.12 m/s of the 0.137 the full step allowed, a
+            // foot was planned out of reach)
+            Gait::Crawl => (3.0 * (p.crawl_swing_s + p.crawl_shift_s) + p.crawl_shift_s, CRAWL_STEP_SHARE * p.max_step_m),
         };
-        let v = p.max_step_m / (0.5 * stance);
+        let v = step / (0.5 * stance);
         [v, v, v / reach_m.max(0.05)]
     }
 
