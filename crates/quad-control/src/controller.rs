@@ -728,21 +728,9 @@ impl Controller {
                 Ok(())
             }
             (Request::Home, State::Folded) => Ok(()),
-            (Request::Sit, State::Standing) => {
+            // (half-way up: back down from where it is)
+            (Request::Sit, State::Standing | State::StandingUp) => {
                 self.start_sit_down(t);
-                Ok(())
-            }
-            // half-way up: back down from where it is
-            (Request::Sit, State::StandingUp) => {
-                self.start_sit_down(t);
-                Ok(())
-            }
-            // walking: the stop first (it brings the feet home), then the sit-down
-            (Request::Sit, State::Walking) => {
-                if let Some(g) = self.gait.as_mut() {
-                    g.stop();
-                }
-                self.after_walk = AfterWalk::Sit;
                 Ok(())
             }
             (Request::Sit, State::SittingDown) => {
@@ -814,9 +802,7 @@ impl Controller {
                         // the planner's ground frame is the standing one: the chassis over the origin
                         let xy = nalgebra::Vector2::new(self.posture.xyz[0], self.posture.xyz[1]);
                         let mut g = Planner::new(self.p.walk, gait, self.footprint, xy, 0.0);
-                        // (the centre of mass in the heading frame: the chassis frame turned by the posture's yaw)
-                        let (cy, sy) = (self.posture.rpy[2].cos(), self.posture.rpy[2].sin());
-                        g.centre_neutral_on(nalgebra::Vector2::new(cy * self.com.x - sy * self.com.y, sy * self.com.x + cy * self.com.y));
+                        g.centre_neutral_on(self.in_heading_frame(self.com.xy()));
                         g.command(gait, velocity);
                         self.gait = Some(g);
                         self.terrain_z_m = 0.0;
@@ -831,11 +817,12 @@ impl Controller {
                 }
                 Ok(())
             }
-            (Request::Stop, State::Walking) => {
+            // the stop brings the feet home; a sit follows it (a stop after a sit withdraws the sit)
+            (Request::Stop | Request::Sit, State::Walking) => {
                 if let Some(g) = self.gait.as_mut() {
                     g.stop();
                 }
-                self.after_walk = AfterWalk::Stand;
+                self.after_walk = if *request == Request::Sit { AfterWalk::Sit } else { AfterWalk::Stand };
                 Ok(())
             }
             (Request::Stop, State::Standing) => Ok(()),
@@ -1084,6 +1071,12 @@ impl Controller {
 
     fn measured_angles(&self) -> LegAngles {
         self.est.q.map(|q| [q.x, q.y, q.z])
+    }
+
+    /// A horizontal vector in the chassis frame, in the walk's heading frame
+    /// (the posture's yaw turns the chassis on top of the heading).
+    fn in_heading_frame(&self, v: nalgebra::Vector2<f64>) -> nalgebra::Vector2<f64> {
+        nalgebra::Rotation2::new(self.posture.rpy[2]) * v
     }
 
     /// The posture as commanded now (with the height correction).
@@ -1413,9 +1406,9 @@ impl Controller {
         // measured: the estimate's velocity in the plan's heading frame (the chassis
         // frame turned back by the posture's yaw: the plan walks the heading, the
         // posture turns the chassis on top of it), and the yaw rate
-        let vb = self.est.rot.transpose() * self.est.velocity;
-        let (cy, sy) = (self.posture.rpy[2].cos(), self.posture.rpy[2].sin());
-        let measured = [cy * vb.x - sy * vb.y, sy * vb.x + cy * vb.y, self.est.rate.z];
+        let vh = self.in_heading_frame((self.est.rot.transpose() * self.est.velocity).xy());
+        let measured = [vh.x, vh.y, self.est.rate.z];
+        let com = self.in_heading_frame(self.com.xy());
         let Some(planner) = self.gait.as_mut() else {
             self.state = State::Standing;
             self.phase = Phase::Stand;
@@ -1483,8 +1476,6 @@ impl Controller {
                 None => {}
             }
         }
-        // (the centre of mass in the heading frame: the chassis frame turned by the posture's yaw)
-        let com = nalgebra::Vector2::new(cy * self.com.x - sy * self.com.y, sy * self.com.x + cy * self.com.y);
         let out = planner.step(dt, measured, com, &sense);
         let (ch, sh) = (out.heading.cos(), out.heading.sin());
         let [vx, vy, _] = out.velocity_world;

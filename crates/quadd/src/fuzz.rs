@@ -226,6 +226,18 @@ pub(crate) fn generate(seed: u64, b: &Bounds, min_s: f64, max_s: f64) -> Scenari
         };
         Entry { t, action }
     };
+    // an injected fault (nothing is expected after it), or an e-stop, cleared: it
+    // stands up again from where the damping left it; the time after, and the view
+    let fault_or_estop = |r: &mut Rng, e: &mut Vec<Entry>, mut t: f64, fault: bool| {
+        if fault {
+            e.push(inject(r, t));
+            return (t + r.time(2.0, 3.0), Seen::Waived);
+        }
+        e.push(op(t, Request::Estop));
+        t += r.time(1.0, 2.0);
+        e.push(op(t, Request::Clear));
+        (t + r.time(0.5, 1.0), Seen::Idle)
+    };
     let mut t = r.time(0.2, 1.0);
     let mut seen = Seen::Idle;
     let mut homed = false;
@@ -282,17 +294,8 @@ pub(crate) fn generate(seed: u64, b: &Bounds, min_s: f64, max_s: f64) -> Scenari
                 } else if x < 0.89 {
                     e.push(op(t, Request::Stop));
                     t += r.time(0.5, 1.5);
-                } else if x < 0.95 {
-                    e.push(inject(&mut r, t));
-                    t += r.time(2.0, 3.0);
-                    seen = Seen::Waived;
                 } else {
-                    // an e-stop, cleared: it stands up again from where the damping left it
-                    e.push(op(t, Request::Estop));
-                    t += r.time(1.0, 2.0);
-                    e.push(op(t, Request::Clear));
-                    t += r.time(0.5, 1.0);
-                    seen = Seen::Idle;
+                    (t, seen) = fault_or_estop(&mut r, &mut e, t, x < 0.95);
                 }
             }
             Seen::Walking(g, v) => {
@@ -328,16 +331,8 @@ pub(crate) fn generate(seed: u64, b: &Bounds, min_s: f64, max_s: f64) -> Scenari
                     e.push(op(t, Request::Sit));
                     t += r.time(7.5, 9.0);
                     seen = Seen::Idle;
-                } else if x < 0.97 {
-                    e.push(inject(&mut r, t));
-                    t += r.time(2.0, 3.0);
-                    seen = Seen::Waived;
                 } else {
-                    e.push(op(t, Request::Estop));
-                    t += r.time(1.0, 2.0);
-                    e.push(op(t, Request::Clear));
-                    t += r.time(0.5, 1.0);
-                    seen = Seen::Idle;
+                    (t, seen) = fault_or_estop(&mut r, &mut e, t, x < 0.97);
                 }
             }
             // (an injected fault stays: the rest of the sequence would only watch it lie there)
