@@ -177,7 +177,7 @@ fn modes(paths: &[String]) -> Vec<(u8, Mode)> {
 }
 
 #[test]
-fn killed_with_sigkill_while_standing_the_servos_fall_into_timeout_damping() {
+fn killed_with_sigkill_while_standing_the_servos_fall_into_timeout_damping_and_a_restart_leaves_them_there() {
     let _rt = rt_lock();
     // the robot: `quadd sim serve`, one pty per bus, outliving the daemon
     let mut server = quadd().args(["sim", "serve", "--per-bus", "--seconds", "60"]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
@@ -200,13 +200,27 @@ fn killed_with_sigkill_while_standing_the_servos_fall_into_timeout_damping() {
     }
     // no command since: every servo's watchdog (0.1 s in every command) has expired
     std::thread::sleep(Duration::from_millis(300));
+    // item 2: a daemon restarted (as systemd's Restart= does) only listens until
+    // an operator acts: the servos stay in the firmware's timeout damping
+    let mut again = quadd().arg("run").arg("--config").arg(vm_tolerant_config()).args(["--fdcanusb", &paths.join(",")]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let again_lines = lines_of(again.stdout.take().unwrap());
+    let r = wait_for(&again_lines, "on the real-time loop", Duration::from_secs(20), &mut seen);
+    std::thread::sleep(Duration::from_millis(1500));
+    kill(&mut again, libc::SIGTERM);
+    let st = again.wait().unwrap();
+    if let Err(e) = r {
+        kill(&mut server, libc::SIGTERM);
+        server.wait().unwrap();
+        panic!("{e}");
+    }
+    assert!(st.success(), "{st:?}");
     let m = modes(&paths);
     // and as mjbots' own client reads them
     let python = std::env::var("QUAD_MOTEUS_PYTHON").ok();
     let theirs = python.as_ref().map(|py| Command::new(py).current_dir(ROOT).arg("tests/clients/servo_modes.py").args(&paths).output().unwrap());
     kill(&mut server, libc::SIGTERM);
     server.wait().unwrap();
-    assert!(m.iter().all(|&(_, mode)| mode == Mode::Timeout), "every servo in timeout (mode 11): {m:?}");
+    assert!(m.iter().all(|&(_, mode)| mode == Mode::Timeout), "every servo in timeout (mode 11), after the restarted daemon too: {m:?}");
     match theirs {
         Some(o) => {
             let text = String::from_utf8_lossy(&o.stdout);
@@ -265,4 +279,98 @@ fn provisioning_writes_reads_back_and_run_refuses_servos_that_differ() {
     assert_eq!(code, 0, "{text}");
     kill(&mut server, libc::SIGTERM);
     server.wait().unwrap();
+}
+
+#[test]
+fn item1_sigterm_while_walking_stops_the_walk_and_sits_down_before_ending() {
+    let _rt = rt_lock();
+    let sc = scenario("term-walk.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n[[at]]\nt = 4.5\ndo = \"walk\"\ngait = \"trot\"\nvelocity = [0.3, 0.0, 0.0]\n");
+    let out = dir().join("term-walk.json");
+    twice("SIGTERM while walking", || {
+        let mut child = quadd()
+            .args(["run", "--sim", "--config"])
+            .arg(vm_tolerant_config())
+            .arg("--scenario")
+            .arg(&sc)
+            .arg("--summary-json")
+            .arg(&out)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let lines = lines_of(child.stdout.take().unwrap());
+        let mut seen = Vec::new();
+        let r = wait_for(&lines, "standing → walking", Duration::from_secs(20), &mut seen).and_then(|()| {
+            // mid-stride, at speed
+            std::thread::sleep(Duration::from_millis(2500));
+            kill(&mut child, libc::SIGTERM);
+            wait_for(&lines, "sitting_down → idle", Duration::from_secs(20), &mut seen)
+        });
+        if r.is_err() {
+            kill(&mut child, libc::SIGKILL);
+        }
+        let status = child.wait().unwrap();
+        r?;
+        assert!(status.success(), "{status:?}");
+        let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        if !v["faults"].as_array().unwrap().is_empty() {
+            return Err(format!("faults: {}", v["faults"]));
+        }
+        assert_eq!((v["signalled"].as_bool(), v["final_state"].as_str(), v["ended"].as_str()), (Some(true), Some("idle"), Some("settled")), "{v}");
+        assert_eq!(v["fell"], false, "{v}");
+        let to: Vec<&str> = v["transitions"].as_array().unwrap().iter().map(|t| t["to"].as_str().unwrap()).collect();
+        assert_eq!(&to[to.len() - 3..], ["walking", "sitting_down", "idle"], "the walk stopped (standing), then sat: {to:?}");
+        Ok(())
+    });
+}
+
+#[test]
+fn item1_an_exit_in_estop_and_a_second_signal_leave_every_servo_damping_not_limp() {
+    let _rt = rt_lock();
+    let mut server = quadd().args(["sim", "serve", "--per-bus", "--seconds", "90"]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let paths = pty_paths(&mut server);
+    let devices = paths.join(",");
+    let run = |name: &str, text: &str, wait: &str, signals: usize| -> Result<Value, String> {
+        let sc = scenario(name, text);
+        let out = dir().join(format!("{name}.json"));
+        let mut daemon = quadd()
+            .arg("run")
+            .arg("--config")
+            .arg(vm_tolerant_config())
+            .args(["--fdcanusb", &devices, "--scenario"])
+            .arg(&sc)
+            .arg("--summary-json")
+            .arg(&out)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let lines = lines_of(daemon.stdout.take().unwrap());
+        let mut seen = Vec::new();
+        let r = wait_for(&lines, wait, Duration::from_secs(20), &mut seen);
+        let t0 = Instant::now();
+        for _ in 0..signals {
+            kill(&mut daemon, libc::SIGTERM);
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let st = daemon.wait().unwrap();
+        r?;
+        assert!(st.success(), "{st:?}");
+        assert!(t0.elapsed() < Duration::from_secs(2), "ended at once: {:?}", t0.elapsed());
+        Ok(serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap())
+    };
+    // e-stopped, then SIGTERM: the exit keeps the e-stop's damping
+    let estop = run("hw-estop.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n[[at]]\nt = 4.5\ndo = \"estop\"\n", "→ estop", 1);
+    let after_estop = modes(&paths);
+    // standing, then two SIGTERMs: the second gives up the sit-down and damps at once
+    let twice = run("hw-twice.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n", "standing_up → standing", 2);
+    let after_twice = modes(&paths);
+    kill(&mut server, libc::SIGTERM);
+    server.wait().unwrap();
+    let (estop, twice) = (estop.unwrap(), twice.unwrap());
+    assert_eq!(estop["final_state"], "estop", "{estop}");
+    assert_eq!(twice["ended"], "second signal", "{twice}");
+    assert!(matches!(twice["final_state"].as_str(), Some("standing" | "sitting_down")), "{twice}");
+    assert!(after_estop.iter().all(|&(_, m)| m == Mode::ZeroVelocity), "damping (mode 12) after an e-stopped exit: {after_estop:?}");
+    assert!(after_twice.iter().all(|&(_, m)| m == Mode::ZeroVelocity), "damping (mode 12) after a second signal: {after_twice:?}");
 }

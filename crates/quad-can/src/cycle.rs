@@ -58,9 +58,10 @@ pub struct CycleReport {
     pub late: usize,
     /// Servos now lost (≥ 3 consecutive misses).
     pub lost: usize,
-    /// Bus errors this cycle (error frames, bus-off, a full queue), by bus number
-    /// (index 0 unused). A bus's error costs that bus's frames only: the other
-    /// buses' exchanges go on.
+    /// Bus errors this cycle (error frames, bus-off, a full queue, a device's
+    /// failed read or write), by bus number; index 0 counts the transport's own
+    /// failures that no one bus owns (a failed SPI transfer, poll). A bus's error
+    /// costs that bus's frames only: the other buses' exchanges go on.
     pub bus_errors: [u16; 9],
 }
 
@@ -74,7 +75,7 @@ const MAX_BUS_ERRORS_PER_CYCLE: usize = 4096;
 /// go on with the others).
 fn bus_of_error(e: &TransportError) -> Option<u8> {
     match e {
-        TransportError::BusOff { bus } | TransportError::BusError { bus, .. } | TransportError::TxFull { bus } | TransportError::NoSuchBus { bus } => Some(*bus),
+        TransportError::BusOff { bus } | TransportError::BusError { bus, .. } | TransportError::BusIo { bus, .. } | TransportError::TxFull { bus } | TransportError::NoSuchBus { bus } => Some(*bus),
         _ => None,
     }
 }
@@ -168,7 +169,7 @@ impl<T: Transport> ServoBus<T> {
                 Ok(Some(_)) => report.late += 1,
                 Ok(None) => break,
                 Err(e) => {
-                    if note(&mut report, e)? >= MAX_BUS_ERRORS_PER_CYCLE {
+                    if note(&mut report, e)? >= MAX_BUS_ERRORS_PER_CYCLE || report.bus_errors[0] > 0 {
                         break;
                     }
                 }
@@ -190,7 +191,8 @@ impl<T: Transport> ServoBus<T> {
                 Ok(Some(f)) => f,
                 Ok(None) => break,
                 Err(e) => {
-                    if note(&mut report, e)? >= MAX_BUS_ERRORS_PER_CYCLE || self.transport.now() >= deadline {
+                    // (a failing transport, not one bus: no reply can come this cycle)
+                    if note(&mut report, e)? >= MAX_BUS_ERRORS_PER_CYCLE || report.bus_errors[0] > 0 || self.transport.now() >= deadline {
                         break;
                     }
                     continue;
@@ -239,10 +241,13 @@ impl<T: Transport> ServoBus<T> {
     }
 }
 
-/// Counts a bus's error in the report (returns the cycle's error count so far),
-/// or passes on an error that is not one bus's.
+/// Counts a transport error in the report (returns the cycle's error count so
+/// far): one bus's in its slot, the whole transport's in slot 0. No I/O error
+/// ends the cycle: the servos it cost go unanswered, and the controller's
+/// silent-bus rules (its safe action) decide what follows — on the robot an
+/// I/O error must never end the loop with the servos limp.
 fn note(report: &mut CycleReport, e: TransportError) -> Result<usize, CycleError> {
-    let bus = bus_of_error(&e).ok_or(e)?;
+    let bus = bus_of_error(&e).unwrap_or(0);
     let slot = &mut report.bus_errors[(bus as usize).min(8)];
     *slot = slot.saturating_add(1);
     Ok(report.bus_errors.iter().map(|&n| n as usize).sum())

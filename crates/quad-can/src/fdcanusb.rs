@@ -175,7 +175,7 @@ impl Transport for FdcanusbTransport {
         let bus = bus_of(frame)?;
         let port = self.ports.iter_mut().find(|p| p.bus == bus).ok_or(TransportError::NoSuchBus { bus })?;
         if port.gone {
-            return Err(TransportError::BusError { bus, detail: format!("{}: the device went away", port.path) });
+            return Err(TransportError::BusIo { bus, op: "fdcanusb write (the device went away)", errno: libc::EIO });
         }
         let n = encode_can_send(frame, &EncodeOptions { disable_brs: false, checksum: port.checksum }, &mut self.line)
             .map_err(|_| TransportError::Device { device: port.path.clone(), detail: "line too long".into() })?;
@@ -198,7 +198,7 @@ impl Transport for FdcanusbTransport {
                 }
                 Err(e) => {
                     port.gone |= e.raw_os_error() == Some(libc::EIO);
-                    return Err(TransportError::BusError { bus, detail: format!("{}: write: {e}", port.path) });
+                    return Err(TransportError::BusIo { bus, op: "fdcanusb write", errno: e.raw_os_error().unwrap_or(libc::EIO) });
                 }
             }
         }
@@ -227,7 +227,7 @@ impl Transport for FdcanusbTransport {
                         // a device that went away, or fails to read, is its bus's failure, not the cycle's
                         Err(e) => {
                             p.gone |= e.raw_os_error() == Some(libc::EIO);
-                            return Err(TransportError::BusError { bus: p.bus, detail: format!("{}: read: {e}", p.path) });
+                            return Err(TransportError::BusIo { bus: p.bus, op: "fdcanusb read", errno: e.raw_os_error().unwrap_or(libc::EIO) });
                         }
                     }
                 }

@@ -64,7 +64,7 @@ impl SocketCanTransport {
         let got = match p.socket.read_frame() {
             Ok(f) => f,
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return Ok(None),
-            Err(e) => return Err(TransportError::Io { context: format!("{}: read", p.interface), source: e }),
+            Err(e) => return Err(TransportError::BusIo { bus: p.bus, op: "SocketCAN read", errno: e.raw_os_error().unwrap_or(libc::EIO) }),
         };
         let (id, data, brs) = match &got {
             CanAnyFrame::Fd(f) => (f.raw_id(), f.data(), f.is_brs()),
@@ -104,7 +104,7 @@ impl Transport for SocketCanTransport {
         match p.socket.write_frame(&f) {
             Ok(()) => Ok(()),
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock || e.raw_os_error() == Some(libc::ENOBUFS) => Err(TransportError::TxFull { bus }),
-            Err(e) => Err(TransportError::Io { context: format!("{}: write", p.interface), source: e }),
+            Err(e) => Err(TransportError::BusIo { bus, op: "SocketCAN write", errno: e.raw_os_error().unwrap_or(libc::EIO) }),
         }
     }
 

@@ -16,6 +16,10 @@ pub enum TransportError {
     BusOff { bus: u8 },
     #[error("bus {bus}: bus error: {detail}")]
     BusError { bus: u8, detail: String },
+    /// A bus's device failed a read or write (an fdcanusb unplugged, a SocketCAN
+    /// interface down: ENETDOWN, EIO): that bus's error, with no allocation.
+    #[error("bus {bus}: {op} failed: {}", std::io::Error::from_raw_os_error(*errno))]
+    BusIo { bus: u8, op: &'static str, errno: i32 },
     #[error("bus {bus}: the transmit queue is full")]
     TxFull { bus: u8 },
     #[error("no bus {bus} on this transport")]

@@ -215,3 +215,60 @@ fn one_buses_error_costs_only_that_buses_frames() {
     let lost: Vec<u8> = servos.iter().zip(bus.health()).filter(|(_, h)| h.lost()).map(|(s, _)| s.address.id).collect();
     assert_eq!(lost, vec![31, 32, 33]);
 }
+
+/// The network behind a transport whose device fails: every call an I/O error
+/// no bus owns (a failed SPI transfer, a poll), or one bus's device gone (ENETDOWN).
+struct Failing {
+    net: SimNetwork,
+    whole: bool,
+    bus_down: Option<u8>,
+}
+
+impl Transport for Failing {
+    fn buses(&self) -> &[u8] {
+        self.net.buses()
+    }
+    fn now(&self) -> quad_can::Nanos {
+        self.net.now()
+    }
+    fn send(&mut self, frame: &quad_can::CanFdFrame) -> Result<(), quad_can::TransportError> {
+        if self.whole {
+            return Err(quad_can::TransportError::Io { context: "spidev: register 0x30".into(), source: std::io::Error::from_raw_os_error(libc::EIO) });
+        }
+        match (self.bus_down, frame.channel) {
+            (Some(b), Some(c)) if c == b as usize => Err(quad_can::TransportError::BusIo { bus: b, op: "SocketCAN write", errno: libc::ENETDOWN }),
+            _ => self.net.send(frame),
+        }
+    }
+    fn receive(&mut self, deadline: quad_can::Nanos) -> Result<Option<quad_can::CanFdFrame>, quad_can::TransportError> {
+        if self.whole {
+            self.net.advance_to(deadline);
+            return Err(quad_can::TransportError::Io { context: "poll".into(), source: std::io::Error::from_raw_os_error(libc::EIO) });
+        }
+        self.net.receive(deadline)
+    }
+}
+
+#[test]
+fn transport_io_errors_are_counted_as_bus_errors_and_never_end_the_cycle() {
+    let servos = quad_v2_servos();
+    let t = Failing { net: network(&servos), whole: false, bus_down: Some(4) };
+    let mut bus = ServoBus::new(t, servos.clone(), LIMITS, QueryResolutions::default()).unwrap();
+    let now = bus.transport.now();
+    // one interface down: its writes fail, the other buses answer
+    let r = bus.cycle(&commands(0.0), now + 2_500_000).unwrap();
+    assert_eq!((r.replies, r.missing, r.bus_errors[4], r.bus_errors[0]), (9, 3, 3, 0), "{r:?}");
+    // the whole transport failing: every servo missing, the errors in slot 0, no error returned
+    bus.transport.bus_down = None;
+    bus.transport.whole = true;
+    for k in 1..=3u64 {
+        let r = bus.cycle(&commands(0.01), now + (k + 1) * 2_500_000).unwrap();
+        assert_eq!((r.replies, r.missing), (0, 12), "{r:?}");
+        assert!(r.bus_errors[0] >= 12 && r.bus_errors[0] <= 14, "one error per send, one draining, one collecting: {r:?}");
+    }
+    assert!(bus.health().iter().all(|h| h.lost()), "three silent cycles lose every servo");
+    // the device back: the servos answer again
+    bus.transport.whole = false;
+    let r = bus.cycle(&commands(0.02), now + 12_500_000).unwrap();
+    assert_eq!((r.replies, r.bus_errors.iter().map(|&n| n as u32).sum::<u32>()), (12, 0), "{r:?}");
+}

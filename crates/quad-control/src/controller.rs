@@ -97,6 +97,8 @@ const HEADING_HOLD_MAX_RAD_S: f64 = 0.1;
 /// What one servo is told, before the limit stage.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Cmd {
+    /// Only ask for the state: the servo stays in whatever mode it is in.
+    Query,
     Stop,
     /// Position, rate, feed-forward torque, maximum torque.
     Hold {
@@ -231,6 +233,8 @@ pub struct Controller {
     last_time: Option<Nanos>,
     last_seq: u32,
     last_result: Option<CommandResult>,
+    /// The velocity a walk request was brought within its limits to, while it is handled.
+    clamped: Option<[f64; 3]>,
     fault: Option<FaultCause>,
     // safety
     misses: [u32; SERVOS],
@@ -245,6 +249,8 @@ pub struct Controller {
     /// Servos seen in fault since the last `clear`: kept stopped.
     faulted: [bool; SERVOS],
     commanded_cycles: [u32; SERVOS],
+    /// Anything but a query sent since start.
+    has_commanded: bool,
     seen_active: [bool; SERVOS],
     /// Cycles in a row each servo's own supply read as a brown-out.
     supply_low_cycles: [u8; SERVOS],
@@ -355,6 +361,7 @@ impl Controller {
             last_time: None,
             last_seq: 0,
             last_result: None,
+            clamped: None,
             fault: None,
             misses: [0; SERVOS],
             faulted: [false; SERVOS],
@@ -363,6 +370,7 @@ impl Controller {
             rest_rpy: [0.0; 3],
             tracking_since: [None; SERVOS],
             commanded_cycles: [0; SERVOS],
+            has_commanded: false,
             seen_active: [false; SERVOS],
             supply_low_cycles: [0; SERVOS],
             posture_goal: Pose::default(),
@@ -442,8 +450,14 @@ impl Controller {
         if input.command.seq != self.last_seq {
             self.last_seq = input.command.seq;
             self.last_result = Some(match self.handle(&input.command.request, t) {
-                Ok(()) => CommandResult::Accepted,
-                Err(r) => CommandResult::Refused(r),
+                Ok(()) => match self.clamped.take() {
+                    Some(velocity) => CommandResult::Clamped { velocity },
+                    None => CommandResult::Accepted,
+                },
+                Err(r) => {
+                    self.clamped = None;
+                    CommandResult::Refused(r)
+                }
             });
         }
         if !matches!(self.state, State::Fault | State::Estop)
@@ -471,6 +485,7 @@ impl Controller {
                 self.limit(&[Cmd::Damp; SERVOS]).expect("damping is always within the limits")
             }
         };
+        self.has_commanded |= commands.iter().any(|c| *c != ServoCommand::Query);
         for (i, c) in commands.iter().enumerate() {
             if matches!(c, ServoCommand::Position(_) | ServoCommand::Damp { .. }) {
                 self.commanded_cycles[i] = self.commanded_cycles[i].saturating_add(1);
@@ -781,10 +796,17 @@ impl Controller {
                     Gait::Trot => ["vx_mps", "vy_mps", "yaw_rate_rad_s"],
                     Gait::Crawl => ["vx_mps (crawl)", "vy_mps (crawl)", "yaw_rate_rad_s (crawl)"],
                 };
+                // not a number: refused; beyond the reach: walked at the reach, and said so
+                // (a stream's full stick must not leave the previous velocity in force)
                 for k in 0..3 {
-                    if !(velocity[k].is_finite() && velocity[k].abs() <= m[k]) {
+                    if !velocity[k].is_finite() {
                         return Err(Refusal::OutOfBounds { what: names[k], value: velocity[k], lower: -m[k], upper: m[k] });
                     }
+                }
+                let asked = velocity;
+                let velocity: [f64; 3] = std::array::from_fn(|k| asked[k].clamp(-m[k], m[k]));
+                if velocity != asked {
+                    self.clamped = Some(velocity);
                 }
                 self.walk_posture_check(&self.posture_goal, gait)?;
                 self.after_walk = AfterWalk::Stand;
@@ -1102,6 +1124,10 @@ impl Controller {
     fn run_state(&mut self, input: &CycleInput, t: Nanos, dt: f64, diag: &mut Option<DiagRequest>) -> Result<[Cmd; SERVOS], FaultCause> {
         let max_torque = self.p.servo.max_torque_nm;
         match self.phase {
+            // Until this controller has commanded anything, idle only listens: a
+            // daemon restarted after a crash leaves the servos in the firmware's
+            // timeout damping (which a stop would end) until an operator acts.
+            Phase::None if !self.has_commanded => Ok([Cmd::Query; SERVOS]),
             Phase::None => Ok([Cmd::Stop; SERVOS]),
             Phase::StopAll { since } => {
                 if secs(t, since) >= self.p.homing.servos_stopped_s {
@@ -1618,6 +1644,7 @@ impl Controller {
                 ..Default::default()
             };
             out[i] = match *c {
+                Cmd::Query => ServoCommand::Query,
                 Cmd::Stop => ServoCommand::Stop,
                 Cmd::Hold { q, qd, tau, max_torque } => {
                     if !(q.is_finite() && qd.is_finite() && tau.is_finite() && max_torque.is_finite()) {

@@ -404,7 +404,19 @@ impl fmt::Display for Refusal {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum CommandResult {
     Accepted,
+    /// Accepted, with its velocity brought inside the smaller of the operator's
+    /// and the gait's limits: the velocity walked.
+    Clamped {
+        velocity: [f64; 3],
+    },
     Refused(Refusal),
+}
+
+impl CommandResult {
+    /// Accepted, clamped or not.
+    pub fn accepted(&self) -> bool {
+        !matches!(self, CommandResult::Refused(_))
+    }
 }
 
 /// What the estimator believes (no simulator truth goes into it).

@@ -57,7 +57,8 @@ fn idle_at_start_and_nothing_moves_without_a_command() {
     for _ in 0..800 {
         let out = p.cycle(&mut c);
         assert_eq!(out.record.state, State::Idle);
-        assert!(out.commands.iter().all(|c| *c == ServoCommand::Stop), "{:?}", out.commands);
+        // only queries: servos a crashed daemon left in timeout damping stay in it
+        assert!(out.commands.iter().all(|c| *c == ServoCommand::Query), "{:?}", out.commands);
         assert!(out.diag.is_none());
     }
 }
@@ -263,7 +264,7 @@ fn every_transition_and_guard() {
             let out = p.cycle(&mut c);
             let (ok, after) = expect(s, r);
             match result(&out) {
-                CommandResult::Accepted => assert!(ok, "{} in {s}: accepted", r.name()),
+                CommandResult::Accepted | CommandResult::Clamped { .. } => assert!(ok, "{} in {s}: accepted", r.name()),
                 CommandResult::Refused(why) => {
                     assert!(!ok, "{} in {s}: refused: {why}", r.name());
                     let text = why.to_string();
@@ -338,8 +339,8 @@ fn home_ends_folded_and_held_and_sit_stops_the_servos() {
 #[test]
 fn walking_from_standing_its_guards_and_a_stop_that_stands_again() {
     let (mut c, mut p) = standing();
-    // beyond teleop.max_velocity (0.5 m/s), or not a number: refused, still standing
-    for v in [[0.6, 0.0, 0.0], [0.0, f64::NAN, 0.0], [0.0, 0.0, -1.5]] {
+    // not a number: refused, still standing
+    for v in [[0.0, f64::NAN, 0.0], [f64::INFINITY, 0.0, 0.0]] {
         p.command(Request::Walk { gait: Gait::Trot, velocity: v });
         let out = p.cycle(&mut c);
         assert!(matches!(result(&out), CommandResult::Refused(Refusal::OutOfBounds { .. })), "{v:?}: {:?}", result(&out));
@@ -366,6 +367,32 @@ fn walking_from_standing_its_guards_and_a_stop_that_stands_again() {
     p.run(&mut c, 0.5);
     p.command(Request::Estop);
     assert_eq!(p.cycle(&mut c).record.state, State::Estop);
+}
+
+#[test]
+fn item4_a_velocity_beyond_the_gaits_reach_is_clamped_and_reported_never_ignored() {
+    let (mut c, mut p) = standing();
+    p.command(Request::Walk { gait: Gait::Crawl, velocity: [0.05, 0.0, 0.0] });
+    assert_eq!(result(&p.cycle(&mut c)), CommandResult::Accepted);
+    p.run(&mut c, 1.0);
+    // crawling forward, a full stick back and left: beyond the crawl's reach and
+    // teleop.max_velocity; walked at the crawl's limits, and the clamp reported
+    p.command(Request::Walk { gait: Gait::Crawl, velocity: [-0.9, 0.6, 2.0] });
+    let out = p.cycle(&mut c);
+    let CommandResult::Clamped { velocity: v } = result(&out) else { panic!("{:?}", result(&out)) };
+    let max = c.params().max_velocity;
+    assert!(v[0] < 0.0 && v[1] > 0.0 && v[2] > 0.0, "the direction asked for: {v:?}");
+    for k in 0..3 {
+        assert!(v[k].abs() <= max[k] + 1e-12, "within teleop.max_velocity: {v:?} {max:?}");
+    }
+    assert!(v[0].abs() < 0.2, "a crawl's own reach, below the operator's {}: {v:?}", max[0]);
+    assert_eq!(out.record.state, State::Walking);
+    // the same asked of a trot: the operator's limits, which the trot reaches
+    p.command(Request::Walk { gait: Gait::Trot, velocity: [-0.9, 0.0, 0.0] });
+    assert_eq!(result(&p.cycle(&mut c)), CommandResult::Clamped { velocity: [-max[0], 0.0, 0.0] });
+    // within the limits: plain acceptance
+    p.command(Request::Walk { gait: Gait::Trot, velocity: [-0.1, 0.0, 0.0] });
+    assert_eq!(result(&p.cycle(&mut c)), CommandResult::Accepted);
 }
 
 #[test]

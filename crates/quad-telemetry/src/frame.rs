@@ -181,7 +181,7 @@ pub struct RecordOut {
     pub est_battery_v: f64,
     /// The fault's numbers (see `fault_kind`): rad/limit, volts/limit, joint bounds, error.
     pub fault_values: [f64; 3],
-    /// A refusal's value, lower, upper.
+    /// A refusal's value, lower, upper; a clamped walk's velocity.
     pub refusal_values: [f64; 3],
     pub cycle: u64,
     pub time_ns: u64,
@@ -204,7 +204,7 @@ pub struct RecordOut {
     pub fault_can_id: u8,
     /// Fault code, mode, bus or leg, by kind.
     pub fault_code: u8,
-    /// 0: none, 1: accepted, 2: refused.
+    /// 0: none, 1: accepted, 2: refused, 3: accepted with its velocity clamped.
     pub command_result: u8,
     /// 0 not in state, 1 not implemented, 2 out of bounds.
     pub refusal_kind: u8,
@@ -703,6 +703,10 @@ impl RecordOut {
         match r.command_result {
             None => {}
             Some(CommandResult::Accepted) => o.command_result = 1,
+            Some(CommandResult::Clamped { velocity }) => {
+                o.command_result = 3;
+                o.refusal_values = velocity;
+            }
             Some(CommandResult::Refused(why)) => {
                 o.command_result = 2;
                 match why {

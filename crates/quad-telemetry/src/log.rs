@@ -439,6 +439,7 @@ impl LogWriter {
         if r.command_result != 0 && prev.is_none_or(|p| p.command_seq != r.command_seq || p.command_result != r.command_result) {
             let text = match r.command_result {
                 1 => format!("command {} accepted", r.command_seq),
+                3 => format!("command {} accepted, its velocity clamped to {:?}", r.command_seq, r.refusal_values),
                 _ => format!(
                     "command {} refused ({}, {} in state {})",
                     r.command_seq,
@@ -447,7 +448,7 @@ impl LogWriter {
                     state_of(r.refusal_state).map_or("?", |s| s.name())
                 ),
             };
-            self.event(t, if r.command_result == 1 { Level::Info } else { Level::Warning }, &text)?;
+            self.event(t, if matches!(r.command_result, 1 | 3) { Level::Info } else { Level::Warning }, &text)?;
         }
         let cmd = &f.input.command;
         if self.last.is_none_or(|p| p.input.command.seq != cmd.seq) && cmd.seq != 0 {

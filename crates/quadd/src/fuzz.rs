@@ -468,10 +468,11 @@ impl<'a> Watch<'a> {
         // the answer to a new command
         if rec.command_seq != self.last_seq && rec.command_seq == k.op.seq {
             self.last_seq = rec.command_seq;
-            if rec.command_result == Some(CommandResult::Accepted) {
+            if let Some(result) = rec.command_result.filter(CommandResult::accepted) {
                 *self.accepted.entry(k.op.request.name()).or_default() += 1;
                 match k.op.request {
-                    Request::Walk { velocity, .. } => self.walk = Some(velocity),
+                    // (the velocity walked: the one asked for, or its clamp)
+                    Request::Walk { velocity, .. } => self.walk = Some(if let CommandResult::Clamped { velocity } = result { velocity } else { velocity }),
                     Request::Stop if self.last_state == State::Walking => {
                         self.walk = None;
                         self.stop_at = Some(t);

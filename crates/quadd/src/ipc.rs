@@ -197,6 +197,7 @@ impl StateBus {
 fn response_for(seq: u32, r: &CommandResult) -> ModeResponse {
     match r {
         CommandResult::Accepted => ModeResponse::new(seq, true, "accepted"),
+        CommandResult::Clamped { velocity: v } => ModeResponse::new(seq, true, &format!("accepted, clamped to the limits: [{:.3}, {:.3}, {:.3}]", v[0], v[1], v[2])),
         CommandResult::Refused(why) => ModeResponse::new(seq, false, &format!("refused: {why}")),
     }
 }

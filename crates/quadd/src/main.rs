@@ -19,6 +19,7 @@ use clap::{Parser, Subcommand};
 
 mod bus_cmd;
 mod doctor;
+mod ending;
 #[cfg(feature = "sim")]
 mod fuzz;
 mod gamepad;

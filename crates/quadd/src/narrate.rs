@@ -31,6 +31,7 @@ impl Narrator {
             self.last_seq = rec.command_seq;
             let text = match rec.command_result {
                 Some(CommandResult::Refused(r)) => format!("refused: {r}"),
+                Some(CommandResult::Clamped { velocity: v }) => format!("accepted, clamped to the limits: [{:.3}, {:.3}, {:.3}]", v[0], v[1], v[2]),
                 _ => "accepted".to_string(),
             };
             say(self.quiet, t, &format!("`{}` {text}", request.name()));

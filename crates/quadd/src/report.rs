@@ -66,7 +66,7 @@ pub fn run(file: &Path, out: Option<&Path>) -> Result<String, String> {
             events.push((t, format!("fault: {} (servo can id {})", r.fault_kind().unwrap_or("?"), r.fault_can_id)));
         }
         if r.command_result != 0 && p.is_none_or(|p| p.command_seq != r.command_seq) {
-            events.push((t, format!("command {} {}", r.command_seq, if r.command_result == 1 { "accepted" } else { "refused" })));
+            events.push((t, format!("command {} {}", r.command_seq, if matches!(r.command_result, 1 | 3) { "accepted" } else { "refused" })));
         }
         prev = Some(f);
         Ok(())

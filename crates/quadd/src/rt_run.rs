@@ -7,10 +7,13 @@
 //! main thread and exchanges data with the loop through lock-free queues
 //! (`crossbeam_queue::ArrayQueue`, `force_push`): the loop never waits for them.
 //!
-//! SIGINT/SIGTERM sit a standing robot down, then stop; a panic on the loop
-//! sends one stop frame to every servo before the process ends; every command
-//! carries the servo watchdog (≤ 0.1 s), so a daemon killed with kill -9
-//! leaves the servos in timeout damping.
+//! SIGINT/SIGTERM or the scenario's end sit the robot down from any state that
+//! bears its weight (a walk stops first: `ending.rs`), a second signal ends at
+//! once; however the loop ends — that, a transport error, a panic on either
+//! thread — its last frame damps every servo under command. Every position
+//! command carries the servo watchdog (≤ 0.1 s), so a daemon killed with
+//! kill -9 leaves the servos in timeout damping, and a restarted one leaves
+//! them there until an operator acts.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -31,6 +34,7 @@ use quad_sim::{
 };
 use serde_json::{Value, json};
 
+use crate::ending::{EndReason, EndStep, Ending, SIT_BEFORE_EXIT_S, Seen};
 use crate::narrate::{DIAG_TIMEOUT_NS, Narrator, say};
 use crate::rt::{Deadlines, LoopStats, RtSetup, now_ns, prepare_thread};
 #[cfg(feature = "sim")]
@@ -116,11 +120,11 @@ enum SimEvent {
     Fault { can_id: u8, kind: ServoFaultKind },
 }
 
-/// SIGINT or SIGTERM seen.
-static SIGNALLED: AtomicBool = AtomicBool::new(false);
+/// SIGINTs and SIGTERMs seen (the first sits the robot down; a second damps at once).
+static SIGNALS: AtomicU32 = AtomicU32::new(0);
 
 extern "C" fn on_signal(_: libc::c_int) {
-    SIGNALLED.store(true, Ordering::Relaxed);
+    SIGNALS.fetch_add(1, Ordering::Relaxed);
 }
 
 /// Queues between the loop and the rest.
@@ -142,7 +146,7 @@ struct Mailboxes {
     #[cfg(feature = "sim")]
     truth: ArrayQueue<(u64, RobotState)>,
     sim_events: ArrayQueue<SimEvent>,
-    /// The loop is to end (after a final stop to every servo).
+    /// The loop is to end (after its final damping frame).
     quit: AtomicBool,
     /// The simulator's thread is to end.
     sim_stop: Arc<AtomicBool>,
@@ -153,8 +157,6 @@ struct Mailboxes {
 const TRUTH_EVERY_NS: u64 = 5_000_000;
 /// Share of a period the bus may take collecting replies (the rest is the cycle function's).
 const BUS_SHARE: f64 = 0.8;
-/// After a SIGINT/SIGTERM, the longest wait for the sit-down before stopping anyway, s.
-const SIT_ON_SIGNAL_S: f64 = 10.0;
 
 pub fn run(opts: RtOptions) -> Result<String, String> {
     #[cfg(not(feature = "sim"))]
@@ -394,7 +396,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         })
         .map_err(|e| e.to_string())?;
 
-    // if anything below panics, unwinding still ends the loop (which stops every servo)
+    // if anything below panics, unwinding still ends the loop (which damps every servo under command)
     let _guard = QuitOnDrop(mb.clone());
     // the operator (the scenario), the printer and the scorer
     let t0 = now_ns();
@@ -404,8 +406,9 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let mut narrator = Narrator::new(opts.quiet);
     let mut last_rec: Option<CycleRecord> = None;
     let mut signal_at: Option<f64> = None;
-    // ending (a signal, or the scenario's end): the time it began, and whether the sit-down was asked
-    let mut ending: Option<(f64, bool)> = None;
+    // ending (a signal, or the scenario's end): the robot sits before the loop ends
+    let mut ending: Option<Ending> = None;
+    let mut end_reason = None;
     let duration = scenario.duration_s;
     let mut sim_failed = false;
     // the first cycle's time: a gamepad recording plays from it
@@ -432,25 +435,33 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             sim_failed = true;
             break;
         }
-        if SIGNALLED.load(Ordering::Relaxed) && signal_at.is_none() {
+        let signals = SIGNALS.load(Ordering::Relaxed);
+        if signals > 0 && signal_at.is_none() {
             signal_at = Some(t);
-            say(opts.quiet, t, "signal: sitting down if standing, then stopping");
-            ending.get_or_insert((t, false));
+            say(opts.quiet, t, "signal: sitting down (a walk stops first), then ending; a second signal damps at once");
+            ending.get_or_insert(Ending::new(t));
         }
         if t >= duration && ending.is_none() {
             // never drop a robot: a real-time run ends sitting
-            ending = Some((t, false));
+            ending = Some(Ending::new(t));
         }
-        if let Some((at, asked)) = ending {
-            let state = last_rec.map(|r| r.state);
-            // standing: sit down; standing up: sit once it stands
-            if !asked && state == Some(State::Standing) {
-                send(&mut op, Request::Sit, false);
-                ending = Some((at, true));
-            }
-            let settled = !matches!(state, Some(State::Standing | State::SittingDown | State::StandingUp));
-            if settled || t - at > SIT_ON_SIGNAL_S {
-                break;
+        if let Some(end) = ending.as_mut() {
+            match end.step(t, last_rec.as_ref().map(Seen::from), signals) {
+                EndStep::Ask(request) => {
+                    let seq = send(&mut op, request, false);
+                    end.sent(seq, t);
+                    say(opts.quiet, t, &format!("ending: {}", request.name()));
+                }
+                EndStep::Wait => {}
+                EndStep::Done(reason) => {
+                    match reason {
+                        EndReason::Settled => {}
+                        EndReason::TimedOut => say(opts.quiet, t, &format!("ending: not sitting after {SIT_BEFORE_EXIT_S} s; damping every servo under command")),
+                        EndReason::Escalated => say(opts.quiet, t, "second signal: damping every servo under command now"),
+                    }
+                    end_reason = Some(reason);
+                    break;
+                }
             }
         }
         while ending.is_none() && next_entry < scenario.entries.len() && scenario.entries[next_entry].t <= t {
@@ -543,7 +554,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     }
     let (stats, notes, (published, publish_failures)) = match joined {
         Ok(r) => r?,
-        Err(_) => return Err("the real-time loop panicked (a stop was sent to every servo)".into()),
+        Err(_) => return Err("the real-time loop panicked (every servo under command was left damping)".into()),
     };
     for n in &notes {
         eprintln!("{n}");
@@ -563,6 +574,11 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         "faults": narrator.faults,
         "transitions": narrator.transitions,
         "signalled": signal_at.is_some(),
+        "ended": end_reason.map(|r| match r {
+            EndReason::Settled => "settled",
+            EndReason::TimedOut => "timed out waiting for the sit",
+            EndReason::Escalated => "second signal",
+        }),
         "bus_errors": rec.bus_errors,
         "limit_code_cycles": rec.limit_code_cycles,
         "loop": { "rate_hz": rate, "lockstep": false, "cycles": stats.cycles, "overruns": stats.overruns, "timing": stats.to_json(), "setup": notes },
@@ -667,7 +683,7 @@ impl Score {
 }
 
 /// Tells the loop to end when dropped — also when the main thread unwinds from a
-/// panic — so that the loop's final stop to every servo is always sent.
+/// panic — so that the loop's final damping frame is always sent.
 struct QuitOnDrop(Arc<Mailboxes>);
 
 impl Drop for QuitOnDrop {
@@ -693,7 +709,8 @@ pub(crate) fn pair(buses: &[u8], devices: Vec<String>, flag: &str) -> Result<Vec
 }
 
 /// The loop: wait for the deadline, one bus exchange, one cycle function,
-/// hand the record over, never wait for anyone. Ends with a stop to every servo.
+/// hand the record over, never wait for anyone. Ends with damping for every
+/// servo under command (`exit_commands`).
 /// `read_imu`: this cycle's IMU sample, if one came (the simulator's queue, the pi3hat's register).
 fn rt_loop<T: Transport>(
     mut bus: ServoBus<T>,
@@ -787,15 +804,27 @@ fn rt_loop<T: Transport>(
         }
         Ok(())
     }));
-    // whatever happened: one stop to every servo
-    let stops = [ServoCommand::Stop; SERVOS];
+    // whatever happened (an end, an error, a panic): damping for every servo under command
+    let last = exit_commands(&commands, ctrl.params().servo.kd_scale);
     let now = bus.transport.now();
-    let _ = bus.cycle(&stops, now + period_ns);
+    let _ = bus.cycle(&last, now + period_ns);
     match result {
         Ok(Ok(())) => Ok(dl.stats),
         Ok(Err(e)) => Err(e),
-        Err(_) => Err("the real-time loop panicked; a stop was sent to every servo".into()),
+        Err(_) => Err("the real-time loop panicked; every servo under command was left damping".into()),
     }
+}
+
+/// The loop's last frame: every servo under command (position or damping) is
+/// left damping (moteus' mode 12, which keeps no watchdog: it damps on after
+/// the daemon is gone, until an operator's stand or stop); the others are only
+/// queried, so whatever mode they are in (stopped, a fault, the firmware's
+/// timeout damping) stays.
+fn exit_commands(last: &[ServoCommand; SERVOS], kd_scale: f64) -> [ServoCommand; SERVOS] {
+    last.map(|c| match c {
+        ServoCommand::Position(_) | ServoCommand::Damp { .. } => ServoCommand::Damp { kd_scale },
+        ServoCommand::Stop | ServoCommand::Query => ServoCommand::Query,
+    })
 }
 
 #[cfg(feature = "sim")]
