@@ -262,7 +262,7 @@ impl Hub {
     /// (the daemon sits down to end) only e-stops are taken. While `pad_driving`
     /// (the gamepad's deadman is held) the gamepad owns the velocity stream and
     /// IPC samples are dropped.
-    pub fn poll(&mut self, stopping: bool, pad_driving: bool, mut next_seq: impl FnMut(Request, bool) -> u32) {
+    pub fn poll(&mut self, stopping: bool, pad_driving: bool, mut next_seq: impl FnMut(Request, bool) -> Result<u32, crate::inbox::QueueFull>) {
         if self.last_update.elapsed() > Duration::from_millis(20) {
             // late subscribers of the description get its history sample
             let _ = self.describe_pub.update_connections();
@@ -275,7 +275,13 @@ impl Hub {
                     let _ = active.send_copy(ModeResponse::new(0, false, &format!("refused: the daemon is stopping (sitting down); only an e-stop is taken, not `{}`", request.name())));
                 }
                 Ok(request) => {
-                    let seq = next_seq(request, false);
+                    let seq = match next_seq(request, false) {
+                        Ok(seq) => seq,
+                        Err(full) => {
+                            let _ = active.send_copy(ModeResponse::new(0, false, &full.to_string()));
+                            continue;
+                        }
+                    };
                     if matches!(request, Request::Estop) {
                         // the e-stop is taken by the loop every cycle: answer now
                         let _ = active.send_copy(ModeResponse::new(seq, true, "accepted: e-stop"));
@@ -308,17 +314,15 @@ impl Hub {
             let fresh = now.saturating_sub(d.stamp_ns) < timeout_ns && d.stamp_ns <= now + 1_000_000;
             if fresh && d.velocity.iter().all(|v| v.is_finite()) {
                 let gait = if d.gait == 1 { Gait::Crawl } else { Gait::Trot };
-                next_seq(Request::Walk { gait, velocity: clamp(d.velocity, &self.teleop) }, true);
+                let _ = next_seq(Request::Walk { gait, velocity: clamp(d.velocity, &self.teleop) }, true);
                 self.drive_active = true;
                 self.last_drive_rx = Some(Instant::now());
             }
         }
         if self.drive_active && self.last_drive_rx.is_none_or(|t| t.elapsed().as_secs_f64() >= self.teleop.stream_timeout_s) {
-            self.drive_active = false;
-            if !stopping {
-                // a mode change: queued in order, never superseded by a later sample
-                next_seq(Request::Stop, false);
-            }
+            // a mode change: queued in order, never superseded by a later sample
+            // (with no room for it yet, asked again next poll)
+            self.drive_active = !stopping && next_seq(Request::Stop, false).is_err();
         }
         // unanswered for too long
         self.pending.retain(|(seq, active, at)| {

@@ -35,6 +35,7 @@ use quad_sim::{
 use serde_json::{Value, json};
 
 use crate::ending::{EndReason, EndStep, Ending, SIT_BEFORE_EXIT_S, Seen};
+use crate::inbox::{MODE_QUEUE_CAPACITY, QueueFull, admit};
 use crate::narrate::{DIAG_TIMEOUT_NS, Narrator, say};
 use crate::rt::{Deadlines, LoopStats, RtSetup, now_ns, prepare_thread};
 #[cfg(feature = "sim")]
@@ -129,7 +130,7 @@ extern "C" fn on_signal(_: libc::c_int) {
 
 /// Queues between the loop and the rest.
 struct Mailboxes {
-    /// Mode changes, in arrival order (never overwritten while there is room).
+    /// Mode changes, in arrival order; a request that finds no room is refused (`inbox::admit`), none is dropped.
     command: ArrayQueue<OperatorCommand>,
     /// The velocity stream's latest sample as a command (capacity 1: the latest wins).
     velocity: ArrayQueue<OperatorCommand>,
@@ -227,7 +228,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     let period_ns = (1e9 / rate).round() as u64;
     let frames = opts.log.as_ref().map(|_| Arc::new(ArrayQueue::new(2048)));
     let mb = Arc::new(Mailboxes {
-        command: ArrayQueue::new(32),
+        command: ArrayQueue::new(MODE_QUEUE_CAPACITY),
         velocity: ArrayQueue::new(1),
         estop_seq: AtomicU32::new(0),
         frames: frames.clone(),
@@ -414,16 +415,19 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     // the first cycle's time: a gamepad recording plays from it
     let mut pad_t0: Option<u64> = None;
     // every operator command, whatever its source, goes through here (see ipc.rs: arbitration)
-    let send = |op: &mut OperatorCommand, request: Request, stream: bool| -> u32 {
-        *op = OperatorCommand { seq: op.seq.saturating_add(1), request };
+    // (the main thread is the queue's only producer: the room `admit` sees cannot shrink before the push)
+    let send = |op: &mut OperatorCommand, request: Request, stream: bool| -> Result<u32, QueueFull> {
+        let next = OperatorCommand { seq: op.seq.saturating_add(1), request };
         if matches!(request, Request::Estop) {
-            mb.estop_seq.store(op.seq, Ordering::Release);
+            mb.estop_seq.store(next.seq, Ordering::Release);
         } else if stream {
-            mb.velocity.force_push(*op);
+            mb.velocity.force_push(next);
         } else {
-            mb.command.force_push(*op);
+            admit(mb.command.len(), &request)?;
+            mb.command.push(next).map_err(|_| QueueFull { queued: mb.command.len(), request: request.name() })?;
         }
-        op.seq
+        *op = next;
+        Ok(next.seq)
     };
     loop {
         let t = secs(now_ns());
@@ -447,11 +451,14 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         }
         if let Some(end) = ending.as_mut() {
             match end.step(t, last_rec.as_ref().map(Seen::from), signals) {
-                EndStep::Ask(request) => {
-                    let seq = send(&mut op, request, false);
-                    end.sent(seq, t);
-                    say(opts.quiet, t, &format!("ending: {}", request.name()));
-                }
+                EndStep::Ask(request) => match send(&mut op, request, false) {
+                    Ok(seq) => {
+                        end.sent(seq, t);
+                        say(opts.quiet, t, &format!("ending: {}", request.name()));
+                    }
+                    // (asked again next pass)
+                    Err(e) => say(opts.quiet, t, &format!("ending: {e}")),
+                },
                 EndStep::Wait => {}
                 EndStep::Done(reason) => {
                     match reason {
@@ -469,10 +476,10 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             let t1 = scenario.entries.get(next_entry + 1).map_or(duration, |n| n.t);
             score.entry(&e, t1, last_rec.as_ref());
             match e.action {
-                Action::Operator(request) => {
-                    send(&mut op, request, false);
-                    say(opts.quiet, t, &format!("operator: {}", request.name()));
-                }
+                Action::Operator(request) => match send(&mut op, request, false) {
+                    Ok(_) => say(opts.quiet, t, &format!("operator: {}", request.name())),
+                    Err(e) => say(opts.quiet, t, &format!("operator: {e}")),
+                },
                 Action::Push { force, seconds } => {
                     let _ = mb.sim_events.push(SimEvent::Push { force, seconds });
                     say(opts.quiet, t, &format!("push {force:?} N for {seconds} s"));
@@ -498,10 +505,10 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
                 }
                 match a.map(crate::gamepad::Action::request) {
                     // while ending (sitting down) only an e-stop is taken
-                    Some((r, stream)) if !stopping || matches!(r, Request::Estop) => {
-                        let seq = send(&mut op, r, stream);
-                        say(opts.quiet, t, &format!("operator (gamepad): {} as command {seq}", r.name()));
-                    }
+                    Some((r, stream)) if !stopping || matches!(r, Request::Estop) => match send(&mut op, r, stream) {
+                        Ok(seq) => say(opts.quiet, t, &format!("operator (gamepad): {} as command {seq}", r.name())),
+                        Err(e) => say(opts.quiet, t, &format!("operator (gamepad): {e}")),
+                    },
                     _ => {}
                 }
             });
@@ -511,9 +518,12 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         if let Some(hub) = hub.as_mut() {
             // while ending (sitting down) only an e-stop is taken
             hub.poll(ending.is_some(), pad_driving, |request, stream| {
-                let seq = send(&mut op, request, stream);
-                say(opts.quiet, t, &format!("operator (ipc): {} as command {seq}", request.name()));
-                seq
+                let r = send(&mut op, request, stream);
+                match &r {
+                    Ok(seq) => say(opts.quiet, t, &format!("operator (ipc): {} as command {seq}", request.name())),
+                    Err(e) => say(opts.quiet, t, &format!("operator (ipc): {e}")),
+                }
+                r
             });
         }
         while let Some(rec) = mb.records.pop() {

@@ -449,10 +449,10 @@ pub(crate) fn play(
             let t1 = scenario.entries.get(next_entry + 1).map_or(scenario.duration_s, |n| n.t);
             segments.push(Segment::new(e.t, t1, e.to_json(), &ls.sim.state(), &ground, last_rec.as_ref()));
             match e.action {
-                Action::Operator(request) => {
-                    inbox.send(request, false);
-                    say(opts.quiet, t_s, &format!("operator: {}", request.name()));
-                }
+                Action::Operator(request) => match inbox.send(request, false) {
+                    Ok(_) => say(opts.quiet, t_s, &format!("operator: {}", request.name())),
+                    Err(e) => say(opts.quiet, t_s, &format!("operator: {e}")),
+                },
                 Action::Push { force, seconds } => {
                     ls.sim.world.push(Vector3::from(force), seconds);
                     say(opts.quiet, t_s, &format!("push {force:?} N for {seconds} s"));
@@ -498,8 +498,10 @@ pub(crate) fn play(
                 }
                 if let Some(a) = a {
                     let (r, stream) = a.request();
-                    let seq = inbox.send(r, stream);
-                    say(opts.quiet, t_s, &format!("operator (gamepad): {} as command {seq}", r.name()));
+                    match inbox.send(r, stream) {
+                        Ok(seq) => say(opts.quiet, t_s, &format!("operator (gamepad): {} as command {seq}", r.name())),
+                        Err(e) => say(opts.quiet, t_s, &format!("operator (gamepad): {e}")),
+                    }
                 }
             });
         }
