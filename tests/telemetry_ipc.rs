@@ -283,3 +283,53 @@ fn ctl_without_a_daemon_says_so() {
     let (ok, text) = ctl("bad/name", &["stand"]);
     assert!(!ok && text.contains("--instance"), "{text}");
 }
+
+/// The daemon's state as `quadd top --once --json` reads it.
+fn state(inst: &str) -> String {
+    let o = quadd(inst).args(["top", "--once", "--json"]).output().unwrap();
+    let top: Value = serde_json::from_slice(&o.stdout).unwrap_or(Value::Null);
+    top["state"].as_str().unwrap_or("?").to_string()
+}
+
+/// Polls the state until it is `want` (true) or `within` passes (false).
+fn state_becomes(inst: &str, want: &str, within: Duration) -> bool {
+    let t0 = Instant::now();
+    while t0.elapsed() < within {
+        if state(inst) == want {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    false
+}
+
+#[test]
+fn item3_a_walk_from_a_client_that_dies_expires_and_the_robot_stands() {
+    let _rt = rt_lock();
+    let inst = instance();
+    let sum = dir().join("expire.json");
+    let mut dm = daemon(&inst, 40.0, &sum);
+    let (ok, text) = ctl(&inst, &["stand"]);
+    assert!(ok, "{text}");
+    assert!(state_becomes(&inst, "standing", Duration::from_secs(15)), "stood: {}", state(&inst));
+    // a walk whose client is killed (a dropped SSH link): the walk expires, the robot stands
+    let mut walk = quadd(&inst).args(["ctl", "walk", "trot", "0.15", "0", "0"]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let walking = state_becomes(&inst, "walking", Duration::from_secs(3));
+    std::thread::sleep(Duration::from_millis(1500));
+    let still = state(&inst);
+    signal(&walk, libc::SIGKILL);
+    let _ = walk.wait();
+    let stood = state_becomes(&inst, "standing", Duration::from_secs(5));
+    // `--for`: the walk ends with the command
+    let (ok2, text2) = ctl(&inst, &["walk", "trot", "0.1", "0", "0", "--for", "1.0"]);
+    let stood_again = state_becomes(&inst, "standing", Duration::from_secs(5));
+    signal(&dm, libc::SIGTERM);
+    assert!(wait_with_timeout(&mut dm, 40).success());
+    assert!(walking && still == "walking", "it walked while the client lived: {still}");
+    assert!(stood, "the client's death stopped the walk: {}", summary(&sum)["transitions"]);
+    assert!(ok2 && text2.contains("the daemon stops walking"), "{text2}");
+    assert!(stood_again, "a walk `--for 1.0` ended with the command");
+    let s = summary(&sum);
+    assert!(s["faults"].as_array().unwrap().is_empty(), "{}", s["faults"]);
+    assert_eq!(s["final_state"], "idle", "SIGTERM sat it down");
+}

@@ -15,15 +15,19 @@
 //! later the gamepad):
 //! 1. An e-stop from any source wins: it bypasses the command slot (the loop
 //!    reads it first, every cycle), and the controller latches it until `clear`.
-//! 2. Mode changes (stand, sit, posture, walk with a held velocity, stop,
-//!    clear) are queued in arrival order and none is lost (the loop takes one
-//!    per cycle); each is acknowledged with the controller's own answer.
+//! 2. Mode changes (stand, sit, posture, stop, clear, and a walk's start) are
+//!    queued in arrival order (the loop takes one per cycle; a full queue
+//!    refuses the newest, keeping room for stops and sits: `inbox::admit`);
+//!    each is acknowledged with the controller's own answer. A walk from IPC
+//!    starts a stream (3.): `quadd ctl walk` keeps it fresh while it runs.
 //! 3. A velocity stream (`quadd ctl drive`, the gamepad) is latest-wins, in a
 //!    slot of its own the loop reads after the mode queue: each fresh sample
 //!    becomes a walk command, clamped to `teleop.max_velocity`; a mode change
 //!    that came after a sample supersedes it. Silent for
 //!    `teleop.stream_timeout_s`, an IPC stream is stale: the daemon sends
-//!    `stop` (walking ends, standing stays).
+//!    `stop` (walking ends, standing stays). No motion command from outside
+//!    the process holds without a fresh sample; only a scenario (inside the
+//!    process) holds a walk.
 //! 4. The gamepad (gamepad.rs) sends on the same three paths: B is an e-stop,
 //!    its buttons are mode changes, its sticks are a stream — but only while
 //!    its deadman (RB) is held, and then it owns the stream: IPC samples are
@@ -286,6 +290,12 @@ impl Hub {
                         // the e-stop is taken by the loop every cycle: answer now
                         let _ = active.send_copy(ModeResponse::new(seq, true, "accepted: e-stop"));
                     } else {
+                        if matches!(request, Request::Walk { .. }) {
+                            // every walk from outside the process is a stream: it expires
+                            // unless its client keeps it fresh (a dropped link stops the robot)
+                            self.drive_active = true;
+                            self.last_drive_rx = Some(Instant::now());
+                        }
                         self.pending.push((seq, active, Instant::now()));
                     }
                 }
@@ -523,7 +533,10 @@ pub enum CtlCommand {
     Stand,
     /// Sit down, then stop the servos.
     Sit,
-    /// Walk with a gait at a held velocity (until `stop`): GAIT trot|crawl, VX VY (m/s), WZ (rad/s).
+    /// Walk with a gait at a velocity for as long as this runs (until Ctrl-C or
+    /// `--for`): GAIT trot|crawl, VX VY (m/s), WZ (rad/s). The walk is a stream
+    /// this command keeps fresh: when it ends or dies (a dropped SSH link), the
+    /// daemon stops the walk after `teleop.stream_timeout_s` and stands.
     Walk {
         gait: String,
         #[arg(allow_hyphen_values = true)]
@@ -532,6 +545,12 @@ pub enum CtlCommand {
         vy: f64,
         #[arg(allow_hyphen_values = true)]
         wz: f64,
+        /// Walk this long, s (default: until Ctrl-C).
+        #[arg(long = "for")]
+        for_s: Option<f64>,
+        /// Samples per second that keep the walk fresh.
+        #[arg(long, default_value_t = 50.0)]
+        rate: f64,
     },
     /// Stream a velocity for a while (stale when it ends: walking stops).
     Drive {
@@ -579,6 +598,23 @@ fn gait_code(g: &str) -> Result<u8, String> {
     }
 }
 
+/// Publishes one velocity sample `rate` times a second for `seconds` (or until
+/// Ctrl-C); returns how many and over how long.
+fn stream_velocity(args: &IpcArgs, node: &Node<ipc::Service>, v: [f64; 3], gait: u8, seconds: f64, rate: f64) -> Result<(u64, f64), String> {
+    let svc = args.drive_service(node)?;
+    let publisher = svc.publisher_builder().create().map_err(|e| format!("iceoryx2: drive publisher: {e:?}"))?;
+    catch_signals();
+    let t0 = Instant::now();
+    let mut n = 0u64;
+    while t0.elapsed().as_secs_f64() < seconds && !STOP.load(std::sync::atomic::Ordering::Relaxed) {
+        let d = DriveCommand { stamp_ns: now_ns(), velocity: v, gait, _pad: [0; 7] };
+        publisher.send_copy(d).map_err(|e| format!("iceoryx2: {e:?}"))?;
+        n += 1;
+        std::thread::sleep(Duration::from_secs_f64(1.0 / rate));
+    }
+    Ok((n, t0.elapsed().as_secs_f64()))
+}
+
 /// `quadd ctl …`: one request, the daemon's answer printed; exit status 1 when refused.
 pub fn run_ctl(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result<(String, bool), String> {
     let node = args.node("quadd-ctl")?;
@@ -590,18 +626,13 @@ pub fn run_ctl(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result<(Stri
         let gait = gait_code(gait)?;
         // the daemon must be there (its mode service says so)
         args.mode_service(&node, false)?;
-        let svc = args.drive_service(&node)?;
-        let publisher = svc.publisher_builder().create().map_err(|e| format!("iceoryx2: drive publisher: {e:?}"))?;
-        catch_signals();
-        let t0 = Instant::now();
-        let mut n = 0u64;
-        while t0.elapsed().as_secs_f64() < *seconds && !STOP.load(std::sync::atomic::Ordering::Relaxed) {
-            let d = DriveCommand { stamp_ns: now_ns(), velocity: v, gait, _pad: [0; 7] };
-            publisher.send_copy(d).map_err(|e| format!("iceoryx2: {e:?}"))?;
-            n += 1;
-            std::thread::sleep(Duration::from_secs_f64(1.0 / rate));
-        }
-        return Ok((format!("streamed {n} velocity samples over {:.2} s; the stream is now stale: the daemon stops walking", t0.elapsed().as_secs_f64()), true));
+        let (n, s) = stream_velocity(args, &node, v, gait, *seconds, *rate)?;
+        return Ok((format!("streamed {n} velocity samples over {s:.2} s; the stream is now stale: the daemon stops walking"), true));
+    }
+    if let CtlCommand::Walk { for_s, rate, .. } = cmd
+        && (!for_s.is_none_or(|s| s.is_finite() && s > 0.0) || !(rate.is_finite() && *rate >= 1.0 && *rate <= 1000.0))
+    {
+        return Err("walk: --for must be a positive number of seconds, --rate in [1, 1000]".into());
     }
     let mut r = ModeRequest::default();
     match cmd {
@@ -611,7 +642,7 @@ pub fn run_ctl(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result<(Stri
         CtlCommand::Estop => r.kind = code::ESTOP,
         CtlCommand::Clear => r.kind = code::CLEAR,
         CtlCommand::Home => r.kind = code::HOME,
-        CtlCommand::Walk { gait, vx, vy, wz } => {
+        CtlCommand::Walk { gait, vx, vy, wz, .. } => {
             r.kind = code::WALK;
             r.gait = gait_code(gait)?;
             r.values = [*vx, *vy, *wz, 0.0];
@@ -634,7 +665,17 @@ pub fn run_ctl(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result<(Stri
     loop {
         if let Ok(Some(resp)) = pending.receive() {
             let ok = resp.accepted == 1;
-            let text = if json_out { json!({"accepted": ok, "seq": resp.seq, "answer": resp.text()}).to_string() } else { resp.text().to_string() };
+            let mut text = if json_out { json!({"accepted": ok, "seq": resp.seq, "answer": resp.text()}).to_string() } else { resp.text().to_string() };
+            // a walk lasts while this process keeps it fresh (the daemon started its stream's clock)
+            if let (true, CtlCommand::Walk { for_s, rate, .. }) = (ok, cmd) {
+                if !json_out {
+                    println!("{text}");
+                    println!("walking while this runs ({}); then the daemon stops the walk", for_s.map_or("Ctrl-C to stop".to_string(), |s| format!("for {s} s")));
+                }
+                let (n, s) = stream_velocity(args, &node, [r.values[0], r.values[1], r.values[2]], r.gait, for_s.unwrap_or(f64::INFINITY), *rate)?;
+                let end = format!("kept the walk fresh with {n} samples over {s:.2} s; the stream is now stale: the daemon stops walking");
+                text = if json_out { json!({"accepted": ok, "seq": resp.seq, "answer": resp.text(), "streamed": n, "seconds": s}).to_string() } else { end };
+            }
             return Ok((text, ok));
         }
         if t0.elapsed() > Duration::from_secs(5) {
