@@ -14,6 +14,32 @@ use serde_json::Value;
 
 const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
 
+/// The largest single allocation each thread has asked for since it last reset
+/// its mark: what the property test below holds the reader and replay to.
+struct PeakAlloc;
+
+thread_local! {
+    static PEAK: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+// SAFETY: forwards to the system allocator; the mark is a const thread-local Cell (no allocation, no destructor).
+unsafe impl std::alloc::GlobalAlloc for PeakAlloc {
+    unsafe fn alloc(&self, l: std::alloc::Layout) -> *mut u8 {
+        let _ = PEAK.try_with(|p| p.set(p.get().max(l.size())));
+        unsafe { std::alloc::System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, l: std::alloc::Layout) {
+        unsafe { std::alloc::System.dealloc(ptr, l) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, l: std::alloc::Layout, new: usize) -> *mut u8 {
+        let _ = PEAK.try_with(|p| p.set(p.get().max(new)));
+        unsafe { std::alloc::System.realloc(ptr, l, new) }
+    }
+}
+
+#[global_allocator]
+static ALLOC: PeakAlloc = PeakAlloc;
+
 fn dir() -> PathBuf {
     let d = std::env::temp_dir().join(format!("quadd-log-{}", std::process::id()));
     std::fs::create_dir_all(&d).unwrap();
@@ -159,6 +185,20 @@ fn a_lockstep_log_replays_bit_identically() {
 
 /// Rewrites the log with one byte of one cycle's input changed.
 fn with_changed_input(src: &Path, dst: &Path, cycle: u64, change: impl Fn(&mut CycleFrame)) {
+    rewritten(
+        src,
+        dst,
+        |_| {},
+        |f| {
+            if f.cycle == cycle {
+                change(f)
+            }
+        },
+    );
+}
+
+/// Rewrites the log with its metadata and every frame passed through the changes.
+fn rewritten(src: &Path, dst: &Path, meta_change: impl Fn(&mut LogMeta), change: impl Fn(&mut CycleFrame)) {
     let mut frames = Vec::new();
     let mut meta = None;
     quad_telemetry::log::read(src, |m| {
@@ -181,14 +221,91 @@ fn with_changed_input(src: &Path, dst: &Path, cycle: u64, change: impl Fn(&mut C
         Ok(())
     })
     .unwrap();
-    let mut w = LogWriter::create(dst, meta.unwrap(), LogOptions::default()).unwrap();
+    let mut meta = meta.unwrap();
+    meta_change(&mut meta);
+    let _ = std::fs::remove_file(dst);
+    let mut w = LogWriter::create(dst, meta, LogOptions::default()).unwrap();
     for mut f in frames {
-        if f.cycle == cycle {
-            change(&mut f);
-        }
+        change(&mut f);
         w.cycle(&f).unwrap();
     }
     w.finish().unwrap();
+}
+
+/// Reads and replays `p` in this process, as `quadd log info` and `quadd
+/// replay` do: `Err` if either panicked or asked for one allocation larger
+/// than the file plus a chunk's worth.
+fn read_and_replay_hold(p: &Path) -> Result<(), String> {
+    let len = std::fs::metadata(p).unwrap().len() as usize;
+    PEAK.with(|m| m.set(0));
+    let r = std::panic::catch_unwind(|| {
+        let _ = quad_telemetry::log::read(p, |_| Ok(()));
+        let _ = quad_telemetry::replay::replay(p);
+    });
+    let peak = PEAK.with(|m| m.get());
+    if r.is_err() {
+        return Err(format!("{}: panicked", p.display()));
+    }
+    // (the controller's own buffers and a decompressed chunk are far below this)
+    let bound = len + (8 << 20);
+    if peak > bound {
+        return Err(format!("{}: one allocation of {peak} bytes for a file of {len}", p.display()));
+    }
+    Ok(())
+}
+
+#[test]
+fn item12_crafted_metadata_and_mutated_bytes_never_panic_replay_or_log_info_nor_over_allocate() {
+    let r = recorded();
+    let d = dir();
+    // metadata a writer never gives, with every cycle at one timestamp (dt = 0: the period stands in)
+    for (k, period) in [f64::NAN, -0.0025, 0.0, f64::INFINITY, 1e300, 5e-324].into_iter().enumerate() {
+        let p = d.join(format!("period{k}.mcap"));
+        rewritten(&r.log, &p, |m| m.period_s = period, |f| f.input.time_ns = 1_000_000_000);
+        read_and_replay_hold(&p).unwrap();
+        let o = quadd().arg("replay").arg(&p).output().unwrap();
+        let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(!o.status.success() && !err.contains("panicked"), "{out}{err}");
+        assert!(format!("{out}{err}").contains("loop period"), "names the bad value: {out}{err}");
+    }
+    for (k, (cfg, urdf)) in [("not toml [[[", None), ("", Some("<robot name=\"x\">")), ("[control]\nloop_rate_hz = -1\n", None)].into_iter().enumerate() {
+        let p = d.join(format!("attach{k}.mcap"));
+        rewritten(
+            &r.log,
+            &p,
+            |m| {
+                m.config_text = cfg.into();
+                if let Some(u) = urdf {
+                    m.urdf_text = u.into();
+                }
+            },
+            |_| {},
+        );
+        read_and_replay_hold(&p).unwrap();
+    }
+    // the bytes of a real log, mutated: overwritten runs (record lengths, opcodes,
+    // chunk headers, metadata strings among them), then cut anywhere
+    let bytes = std::fs::read(&r.log).unwrap();
+    let n = bytes.len();
+    let case = d.join("mutated.mcap");
+    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config { cases: 48, failure_persistence: None, ..Default::default() });
+    use proptest::prelude::*;
+    let strategy = (proptest::collection::vec((0..n, any::<u64>(), 1usize..=8), 1..4), prop_oneof![Just(n), 8..n]);
+    runner
+        .run(&strategy, |(writes, cut)| {
+            let mut b = bytes.clone();
+            for (at, v, width) in writes {
+                for (i, byte) in v.to_le_bytes().iter().take(width).enumerate() {
+                    if let Some(x) = b.get_mut(at + i) {
+                        *x = *byte;
+                    }
+                }
+            }
+            b.truncate(cut);
+            std::fs::write(&case, &b).unwrap();
+            read_and_replay_hold(&case).map_err(TestCaseError::fail)
+        })
+        .unwrap_or_else(|e| panic!("{e}; the case is in {}", case.display()));
 }
 
 #[test]

@@ -47,8 +47,8 @@ pub const CONFIG_ATTACHMENT: &str = "config/quad_v2.toml";
 pub const URDF_ATTACHMENT: &str = "config/robot.urdf";
 /// Largest record (and decompressed chunk) the reader accepts; the writer's chunks are ~1 MiB.
 const MAX_RECORD: u64 = 256 << 20;
-/// Largest decompressed chunk accepted (the writer's are ~1 MiB).
-const MAX_CHUNK: u64 = 64 << 20;
+/// Largest decompressed chunk accepted (the writer closes its chunks at 1 MiB).
+const MAX_CHUNK: u64 = 4 << 20;
 
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
@@ -616,6 +616,8 @@ const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -> Result<ReadReport, LogError> {
     let fmt = |what: String| LogError::Format { file: path.to_path_buf(), what };
     let file = File::open(path).map_err(|source| LogError::Io { file: path.to_path_buf(), source })?;
+    // no record is longer than what is left of the file: nothing is allocated for lengths a file does not hold
+    let file_len = file.metadata().map_err(|source| LogError::Io { file: path.to_path_buf(), source })?.len();
     let mut r = std::io::BufReader::with_capacity(1 << 16, file);
     let mut report = ReadReport::default();
     let mut hasher = crc32fast::Hasher::new();
@@ -670,6 +672,11 @@ pub fn read(path: &Path, mut each: impl FnMut(&Message) -> Result<(), String>) -
         let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
         if opcode == 0 || len > MAX_RECORD {
             report.damage = damage(offset, format!("a record with opcode {opcode:#04x} and length {len} is not MCAP (corrupted)"));
+            break;
+        }
+        let left = file_len.saturating_sub(offset + 9);
+        if len > left {
+            report.damage = damage(offset, format!("a record (opcode {opcode:#04x}) claims {len} bytes, {left} are left in the file (cut short, or a corrupted length)"));
             break;
         }
         body.resize(len as usize, 0);

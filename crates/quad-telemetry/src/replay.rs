@@ -83,6 +83,19 @@ pub fn replay(path: &Path) -> Result<ReplayReport, LogError> {
     Ok(rep)
 }
 
+/// Loop periods a run can have had (`quadd run --rate` takes (0, 10 kHz]; the
+/// controller's timers need a positive, finite one).
+pub const PERIOD_RANGE_S: std::ops::RangeInclusive<f64> = 1e-4..=1.0;
+
+/// A loop period from a log's metadata, checked.
+pub fn checked_period_s(p: f64) -> Result<f64, String> {
+    if PERIOD_RANGE_S.contains(&p) {
+        Ok(p)
+    } else {
+        Err(format!("the log's metadata gives a loop period of {p} s (period_s_bits); a run's is in [{}, {}] s: not a log quadd wrote", PERIOD_RANGE_S.start(), PERIOD_RANGE_S.end()))
+    }
+}
+
 /// The controller as the run built it, from the log's attachments and metadata.
 pub fn build(attachments: &std::collections::BTreeMap<String, Vec<u8>>, md: &std::collections::BTreeMap<String, String>) -> Result<Controller, String> {
     let text = |name: &str| -> Result<&str, String> {
@@ -94,7 +107,7 @@ pub fn build(attachments: &std::collections::BTreeMap<String, Vec<u8>>, md: &std
     cfg.check_against_urdf(&urdf).map_err(|e| e.to_string())?;
     let (mut params, model) = ControlParams::new(&cfg, &urdf).map_err(|e| e.to_string())?;
     let bits = md.get("period_s_bits").and_then(|b| u64::from_str_radix(b, 16).ok()).ok_or("the log's metadata has no period_s_bits")?;
-    params.period_s = f64::from_bits(bits);
+    params.period_s = checked_period_s(f64::from_bits(bits))?;
     params.imu_available = match md.get("imu_available").map(String::as_str) {
         Some("true") => true,
         Some("false") => false,
