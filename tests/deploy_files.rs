@@ -42,6 +42,8 @@ fn the_daemon_s_unit_runs_quadd_on_the_pi3hat_with_real_time_limits_and_never_re
     assert_eq!(key(&u, "LimitMEMLOCK"), ["infinity"]);
     // a crash restarts it, idle: no scenario, no walk on the command line
     assert_eq!(key(&u, "Restart"), ["on-failure"]);
+    // a stop waits for the walk's stop and the sit-down (the daemon gives them 15 s) before systemd's SIGKILL
+    assert_eq!((key(&u, "KillSignal"), key(&u, "TimeoutStopSec")), (vec!["SIGTERM"], vec!["20"]));
     let cmd = key(&u, "ExecStart")[0];
     assert!(cmd.contains("run --pi3hat") && !cmd.contains("--scenario"), "{cmd}");
     // the command line is one quadd takes: here it stops at the missing pi3hat, not at its flags
@@ -56,11 +58,14 @@ fn the_logger_s_unit_shares_the_daemon_s_iceoryx2_directory_and_its_command_line
     assert!(ipc.iter().any(|e| e.starts_with("QUAD_IPC_ROOT=/run/quad/")), "{ipc:?}");
     assert_eq!(key(&l, "Environment"), ipc);
     assert_eq!(key(&d, "RuntimeDirectoryPreserve"), ["yes"], "the directory outlives a daemon restart");
-    let out = std::env::temp_dir().join(format!("quad-deploy-{}.mcap", std::process::id()));
+    let out = std::env::temp_dir().join(format!("quad-deploy-logs-{}", std::process::id()));
+    // never one fixed file a restart would truncate: a directory of recordings under a cap
+    let cmd = key(&l, "ExecStart")[0];
+    assert!(cmd.contains("--dir /var/lib/quad/logs") && cmd.contains("--keep-mb") && !cmd.contains("--out"), "{cmd}");
     let err = exec_start(&l, &|a| {
         a.into_iter()
             .map(|x| {
-                if x.ends_with(".mcap") {
+                if x == "/var/lib/quad/logs" {
                     out.display().to_string()
                 } else if x == "30" {
                     "0.2".into()

@@ -333,3 +333,44 @@ fn item3_a_walk_from_a_client_that_dies_expires_and_the_robot_stands() {
     assert!(s["faults"].as_array().unwrap().is_empty(), "{}", s["faults"]);
     assert_eq!(s["final_state"], "idle", "SIGTERM sat it down");
 }
+
+#[test]
+fn item10_a_log_never_overwrites_and_a_recording_directory_keeps_within_its_cap() {
+    let _rt = rt_lock();
+    let inst = instance();
+    let d = dir().join("recordings");
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    // a file named explicitly that exists: refused, and left as it was
+    let existing = dir().join("crash.mcap");
+    std::fs::write(&existing, b"the log of the crash").unwrap();
+    let sum = dir().join("keep.json");
+    let mut dm = daemon(&inst, 12.0, &sum);
+    let o = quadd(&inst).args(["log", "--out"]).arg(&existing).args(["--duration", "1"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("already exists") && err.contains("never overwritten"), "{err}");
+    assert_eq!(std::fs::read(&existing).unwrap(), b"the log of the crash");
+    let sc = dir().join("short.toml");
+    std::fs::write(&sc, "duration = 0.5\n").unwrap();
+    let o = quadd(&inst).args(["run", "--sim", "--lockstep", "--quiet", "--scenario"]).arg(&sc).arg("--log").arg(&existing).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("already exists"), "quadd run --log: {err}");
+    assert_eq!(std::fs::read(&existing).unwrap(), b"the log of the crash");
+    // the service's way: a directory, a new file per start (three restarts), the oldest deleted to keep two
+    for _ in 0..3 {
+        let o = quadd(&inst).args(["log", "--dir"]).arg(&d).args(["--keep-files", "2", "--duration", "1"]).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    signal(&dm, libc::SIGTERM);
+    assert!(wait_with_timeout(&mut dm, 30).success());
+    let mut names: Vec<String> = std::fs::read_dir(&d).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().to_string()).collect();
+    names.sort();
+    assert_eq!(names.len(), 2, "{names:?}");
+    for n in &names {
+        assert!(n.starts_with("quad-") && n.ends_with(".mcap") && n.len() > "quad-20261224T000000Z-".len(), "{n}");
+        let o = quadd(&inst).args(["log", "info", "--json"]).arg(d.join(n)).output().unwrap();
+        let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert!(o.status.success() && v["complete"] == true && v["cycles"].as_u64().unwrap() > 100, "{n}: {v}");
+    }
+    assert_ne!(names[0], names[1]);
+}

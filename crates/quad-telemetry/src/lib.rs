@@ -7,6 +7,7 @@
 //! bus's transports or the simulator: `quadd` moves the bytes, and the
 //! controller (quad-control) is only called, never changed, by replay.
 
+pub mod files;
 pub mod frame;
 pub mod ipc;
 pub mod log;

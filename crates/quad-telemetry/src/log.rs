@@ -85,11 +85,14 @@ pub struct LogOptions {
     /// Start a new file after this many bytes / seconds of log time.
     pub rotate_bytes: Option<u64>,
     pub rotate_s: Option<f64>,
+    /// Make what was flushed durable (fdatasync) at least this often, and at
+    /// every rotation and close: a power cut loses at most about this much.
+    pub sync_every_s: f64,
 }
 
 impl Default for LogOptions {
     fn default() -> Self {
-        LogOptions { view_hz: 100.0, flush_every_s: 0.1, rotate_bytes: None, rotate_s: None }
+        LogOptions { view_hz: 100.0, flush_every_s: 0.1, rotate_bytes: None, rotate_s: None, sync_every_s: 1.0 }
     }
 }
 
@@ -164,6 +167,8 @@ pub trait Mirror: Send {
 
 struct Open {
     w: mcap::Writer<Counting<BufWriter<File>>>,
+    /// The same open file, for fdatasync (the writer owns the other handle).
+    sync: File,
     ids: Vec<u16>,
     path: PathBuf,
     first_ns: Option<u64>,
@@ -182,7 +187,13 @@ pub struct WriteStats {
 
 pub struct LogWriter {
     open: Option<Open>,
+    target: LogTarget,
+    /// The target's path for errors before a file is open.
     base: PathBuf,
+    last_sync: Instant,
+    /// Durable syncs done, and the longest one, s.
+    pub syncs: u64,
+    pub slowest_sync_s: f64,
     meta: LogMeta,
     opts: LogOptions,
     last_flush: Instant,
@@ -203,17 +214,32 @@ fn ts(ns: u64) -> Timestamp {
 }
 
 impl LogWriter {
+    /// A log at exactly `path`, refused if anything is there (never truncated).
     pub fn create(path: &Path, meta: LogMeta, opts: LogOptions) -> Result<Self, LogError> {
-        let mut w = Self::new(path.to_path_buf(), meta, opts, None);
-        w.open_file(path.to_path_buf())?;
+        Self::create_in(LogTarget::File(path.to_path_buf()), meta, opts)
+    }
+
+    /// A log at its target: a file, or a new recording in a directory (the
+    /// directory's retention applied as each file opens).
+    pub fn create_in(target: LogTarget, meta: LogMeta, opts: LogOptions) -> Result<Self, LogError> {
+        let mut w = Self::new(target, meta, opts, None);
+        w.open_next()?;
         Ok(w)
     }
 
-    fn new(base: PathBuf, meta: LogMeta, opts: LogOptions, mirror: Option<Box<dyn Mirror>>) -> Self {
+    fn new(target: LogTarget, meta: LogMeta, opts: LogOptions, mirror: Option<Box<dyn Mirror>>) -> Self {
         let view_every_ns = if opts.view_hz.is_finite() && opts.view_hz > 0.0 { (1e9 / opts.view_hz) as u64 } else { u64::MAX };
+        let base = match &target {
+            LogTarget::File(p) => p.clone(),
+            LogTarget::Directory { dir, .. } => dir.clone(),
+        };
         LogWriter {
             open: None,
             to_file: mirror.is_none(),
+            target,
+            last_sync: Instant::now(),
+            syncs: 0,
+            slowest_sync_s: 0.0,
             base,
             meta,
             opts,
@@ -229,6 +255,11 @@ impl LogWriter {
         }
     }
 
+    /// The file being written, if any.
+    pub fn current_file(&self) -> Option<&Path> {
+        self.open.as_ref().map(|o| o.path.as_path())
+    }
+
     /// Also hands every message to `mirror` (the live view).
     pub fn with_mirror(mut self, mirror: Box<dyn Mirror>) -> Self {
         self.mirror = Some(mirror);
@@ -237,15 +268,46 @@ impl LogWriter {
 
     /// A writer with no file: everything goes to `mirror` only.
     pub fn mirror_only(meta: LogMeta, opts: LogOptions, mirror: Box<dyn Mirror>) -> Self {
-        Self::new(PathBuf::new(), meta, opts, Some(mirror))
+        Self::new(LogTarget::File(PathBuf::new()), meta, opts, Some(mirror))
     }
 
     fn mcap_err(&self, source: mcap::McapError) -> LogError {
         LogError::Mcap { file: self.open.as_ref().map_or(self.base.clone(), |o| o.path.clone()), source }
     }
 
+    /// Opens the target's next file (never over an existing one), then applies its retention.
+    fn open_next(&mut self) -> Result<(), LogError> {
+        let now = std::time::SystemTime::now();
+        let mut n = self.stats.files.len();
+        let path = loop {
+            let path = self.target.path(n, now);
+            match self.open_file(path.clone()) {
+                Ok(()) => break path,
+                // a directory's name taken (two starts in one second): the next number
+                Err(LogError::Io { source, .. }) if source.kind() == std::io::ErrorKind::AlreadyExists && matches!(self.target, LogTarget::Directory { .. }) && n < 999 => n += 1,
+                Err(e) => return Err(e),
+            }
+        };
+        // a full disk must not stop the recording: what could not be deleted is said, not fatal
+        if let Err(e) = self.target.apply_retention(&path) {
+            eprintln!("warning: log retention in {}: {e}", self.base.display());
+        }
+        Ok(())
+    }
+
     fn open_file(&mut self, path: PathBuf) -> Result<(), LogError> {
-        let file = File::create(&path).map_err(|source| LogError::Io { file: path.clone(), source })?;
+        let file = File::create_new(&path).map_err(|source| {
+            let exists = source.kind() == std::io::ErrorKind::AlreadyExists;
+            LogError::Io {
+                file: path.clone(),
+                source: if exists { std::io::Error::new(source.kind(), "already exists: a log is never overwritten (name a new file, or record into a directory: quadd log --dir)") } else { source },
+            }
+        })?;
+        let sync = file.try_clone().map_err(|source| LogError::Io { file: path.clone(), source })?;
+        // the new name itself durable: a power cut must not take the whole file with it
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            let _ = File::open(dir).and_then(|d| d.sync_all());
+        }
         let me = |source| LogError::Mcap { file: path.clone(), source };
         let opts = mcap::WriteOptions::new()
             .profile("")
@@ -289,7 +351,7 @@ impl LogWriter {
             ids.push(w.add_channel(sid, c.topic, &c.message_encoding, &c.metadata).map_err(me)?);
         }
         self.stats.files.push(path.clone());
-        self.open = Some(Open { w, ids, path, first_ns: None, bytes });
+        self.open = Some(Open { w, sync, ids, path, first_ns: None, bytes });
         self.last_view_ns = None;
         Ok(())
     }
@@ -376,23 +438,35 @@ impl LogWriter {
         if self.last_flush.elapsed().as_secs_f64() >= self.opts.flush_every_s { self.flush() } else { Ok(()) }
     }
 
-    /// Closes the open chunk and hands it to the kernel (a killed process loses nothing before this).
+    /// Closes the open chunk and hands it to the kernel (a killed process loses
+    /// nothing before this); once `sync_every_s` has passed, makes it durable
+    /// too (fdatasync: a power cut loses nothing before that).
     pub fn flush(&mut self) -> Result<(), LogError> {
         self.last_flush = Instant::now();
         if let Some(o) = self.open.as_mut() {
             let r = o.w.flush();
-            return r.map_err(|e| self.mcap_err(e));
+            r.map_err(|e| self.mcap_err(e))?;
+            if self.last_sync.elapsed().as_secs_f64() >= self.opts.sync_every_s {
+                self.sync()?;
+            }
+        }
+        Ok(())
+    }
+
+    /// fdatasync of the open file (what was flushed to it).
+    fn sync(&mut self) -> Result<(), LogError> {
+        self.last_sync = Instant::now();
+        if let Some(o) = &self.open {
+            o.sync.sync_data().map_err(|source| LogError::Io { file: o.path.clone(), source })?;
+            self.syncs += 1;
+            self.slowest_sync_s = self.slowest_sync_s.max(self.last_sync.elapsed().as_secs_f64());
         }
         Ok(())
     }
 
     fn rotate(&mut self) -> Result<(), LogError> {
         self.close()?;
-        let n = self.stats.files.len();
-        let stem = self.base.file_stem().map_or("log".into(), |s| s.to_string_lossy().to_string());
-        let ext = self.base.extension().map_or("mcap".into(), |s| s.to_string_lossy().to_string());
-        let next = self.base.with_file_name(format!("{stem}.{n}.{ext}"));
-        self.open_file(next)
+        self.open_next()
     }
 
     fn close(&mut self) -> Result<(), LogError> {
@@ -400,6 +474,8 @@ impl LogWriter {
             o.w.finish().map_err(|source| LogError::Mcap { file: o.path.clone(), source })?;
             let mut inner = o.w.into_inner();
             inner.flush().map_err(|source| LogError::Io { file: o.path.clone(), source })?;
+            o.sync.sync_data().map_err(|source| LogError::Io { file: o.path.clone(), source })?;
+            self.syncs += 1;
             self.stats.bytes += o.bytes.load(Ordering::Relaxed);
         }
         Ok(())
@@ -606,6 +682,8 @@ pub struct Message<'a> {
 }
 
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+
+pub use crate::files::{LogTarget, Retention};
 
 /// Reads a log from start to end, handing every message to `each`, checking
 /// every CRC (chunks, attachments, the data section, the summary). A damaged

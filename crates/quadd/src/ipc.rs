@@ -458,9 +458,12 @@ fn start_live(addr: &str) -> Result<Box<dyn quad_telemetry::log::Mirror>, String
 
 /// `quadd log --out FILE` / `--live ADDR`: the logger as its own process,
 /// subscribed to the state bus, writing a file, serving the live view, or both.
-pub fn run_logger(args: &IpcArgs, out: Option<&std::path::Path>, live: Option<&str>, opts: LogOptions, duration_s: Option<f64>, wait_s: f64) -> Result<String, String> {
+pub fn run_logger(args: &IpcArgs, out: Option<quad_telemetry::log::LogTarget>, live: Option<&str>, opts: LogOptions, duration_s: Option<f64>, wait_s: f64) -> Result<String, String> {
     if out.is_none() && live.is_none() {
-        return Err("quadd log: give --out FILE, --live ADDR, or both".into());
+        return Err("quadd log: give --out FILE or --dir DIR, --live ADDR, or both".into());
+    }
+    if let Some(quad_telemetry::log::LogTarget::Directory { dir, .. }) = &out {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: cannot create the recording directory: {e}", dir.display()))?;
     }
     catch_signals();
     // the port first: a bad address fails before any waiting
@@ -489,8 +492,8 @@ pub fn run_logger(args: &IpcArgs, out: Option<&std::path::Path>, live: Option<&s
     };
     let mut w = match (out, mirror) {
         (Some(out), m) => {
-            let w = LogWriter::create(out, meta, opts).map_err(|e| e.to_string())?;
-            eprintln!("quadd log: recording instance `{}` into {}", args.instance, out.display());
+            let w = LogWriter::create_in(out, meta, opts).map_err(|e| e.to_string())?;
+            eprintln!("quadd log: recording instance `{}` into {}", args.instance, w.current_file().map_or("?".into(), |p| p.display().to_string()));
             match m {
                 Some(m) => w.with_mirror(m),
                 None => w,

@@ -162,9 +162,21 @@ enum Command {
     Log {
         #[command(subcommand)]
         command: Option<telemetry::LogCommand>,
-        /// Record the daemon's cycles into this MCAP file until it stops, a signal, or --duration.
-        #[arg(long)]
+        /// Record the daemon's cycles into this MCAP file until it stops, a signal, or
+        /// --duration (refused if the file exists: a log is never overwritten).
+        #[arg(long, conflicts_with = "dir")]
         out: Option<PathBuf>,
+        /// Record into this directory instead: one new file per start, named by its
+        /// UTC start time and the boot (`quad-<time>-<boot>-<n>.mcap`), the oldest
+        /// deleted to keep within --keep-mb / --keep-files (the service's way).
+        #[arg(long)]
+        dir: Option<PathBuf>,
+        /// With --dir: keep the directory's recordings within this many MB.
+        #[arg(long, requires = "dir", value_parser = positive_f64)]
+        keep_mb: Option<f64>,
+        /// With --dir: keep at most this many recordings.
+        #[arg(long, requires = "dir")]
+        keep_files: Option<usize>,
         /// Serve the same channels live to the Foxglove app over WebSocket on HOST:PORT
         /// (port 0: any free one); needs a quadd built with `--features live`.
         #[arg(long, value_name = "HOST:PORT")]
@@ -380,11 +392,19 @@ fn main() -> ExitCode {
         #[cfg(feature = "sim")]
         Command::Sim { config, command } => sim_cmd::run(config.as_deref(), command).map(|t| (t, true)),
         Command::Log { command: Some(command), .. } => telemetry::run_log(command),
-        Command::Log { command: None, out, live, duration, wait, log_opts, ipc } if out.is_some() || live.is_some() => {
+        Command::Log { command: None, out, dir, keep_mb, keep_files, live, duration, wait, log_opts, ipc } if out.is_some() || dir.is_some() || live.is_some() => {
             let opts = quad_telemetry::log::LogOptions { flush_every_s: 0.05, ..log_opts.options() };
-            ipc::run_logger(&ipc, out.as_deref(), live.as_deref(), opts, duration, wait).map(|t| (t, true))
+            let target = match (out, dir) {
+                (Some(f), _) => Some(quad_telemetry::log::LogTarget::File(f)),
+                (None, Some(dir)) => {
+                    let keep = quad_telemetry::log::Retention { max_bytes: keep_mb.map(|m| (m * 1e6) as u64), max_files: keep_files };
+                    Some(quad_telemetry::log::LogTarget::Directory { dir, keep })
+                }
+                (None, None) => None,
+            };
+            ipc::run_logger(&ipc, target, live.as_deref(), opts, duration, wait).map(|t| (t, true))
         }
-        Command::Log { command: None, .. } => Err("quadd log: give --out FILE (and/or --live HOST:PORT) to record a running daemon, or `info FILE` / `export FILE --csv`".into()),
+        Command::Log { command: None, .. } => Err("quadd log: give --out FILE or --dir DIR (and/or --live HOST:PORT) to record a running daemon, or `info FILE` / `export FILE --csv`".into()),
         Command::Ctl { command, json, ipc } => ipc::run_ctl(&ipc, &command, json),
         Command::Top { once, json, wait, ipc } => ipc::run_top(&ipc, once, json, wait),
         Command::Report { file, out } => report::run(&file, out.as_deref()).map(|t| (t, true)),
