@@ -30,5 +30,5 @@ pub mod wire;
 
 pub use cycle::{CycleError, CycleReport, LOST_AFTER_MISSES, ServoBus, ServoHealth, ServoSpec};
 pub use moteus_protocol::{CanFdFrame, Mode};
-pub use protocol::{CommandLimits, JointUnits, PositionTarget, QueryResolutions, ServoAddress, ServoCommand, ServoState};
+pub use protocol::{CommandLimits, HomeState, JointUnits, PositionTarget, QueryResolutions, ServoAddress, ServoCommand, ServoState};
 pub use transport::{Nanos, Transport, TransportError};

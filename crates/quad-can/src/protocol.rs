@@ -209,6 +209,9 @@ pub struct QueryResolutions {
     pub voltage: Resolution,
     pub temperature: Resolution,
     pub fault: Resolution,
+    /// Register 0x00c: whether the servo still knows its output position (a
+    /// power-cycled servo does not), read every cycle so homing is never skipped.
+    pub home_state: Resolution,
 }
 
 impl Default for QueryResolutions {
@@ -221,6 +224,7 @@ impl Default for QueryResolutions {
             voltage: Resolution::Int8,
             temperature: Resolution::Int8,
             fault: Resolution::Int8,
+            home_state: Resolution::Int8,
         }
     }
 }
@@ -238,7 +242,7 @@ impl QueryResolutions {
         q.power = Resolution::Ignore;
         q.motor_temperature = Resolution::Ignore;
         q.trajectory_complete = Resolution::Ignore;
-        q.home_state = Resolution::Ignore;
+        q.home_state = self.home_state;
         q.voltage = self.voltage;
         q.temperature = self.temperature;
         q.fault = self.fault;
@@ -297,11 +301,13 @@ pub struct ServoState {
     pub temperature_c: f64,
     /// moteus fault code (0: none; e.g. 102: limiting to the commanded max torque... see moteus' docs).
     pub fault: i8,
+    /// Register 0x00c, when the query asks for it.
+    pub home_state: Option<HomeState>,
 }
 
 impl Default for ServoState {
     fn default() -> Self {
-        ServoState { mode: Mode::Stopped, position_rad: f64::NAN, velocity_rad_s: f64::NAN, torque_nm: f64::NAN, voltage_v: f64::NAN, temperature_c: f64::NAN, fault: 0 }
+        ServoState { mode: Mode::Stopped, position_rad: f64::NAN, velocity_rad_s: f64::NAN, torque_nm: f64::NAN, voltage_v: f64::NAN, temperature_c: f64::NAN, fault: 0, home_state: None }
     }
 }
 
@@ -362,7 +368,7 @@ pub fn decode_reply(frame: &CanFdFrame, units: &JointUnits, expected: &QueryReso
         }
     }
     let e = expected;
-    for (reg, res) in [(0u16, e.mode), (1, e.position), (2, e.velocity), (3, e.torque), (0x0d, e.voltage), (0x0e, e.temperature), (0x0f, e.fault)] {
+    for (reg, res) in [(0u16, e.mode), (1, e.position), (2, e.velocity), (3, e.torque), (0x0c, e.home_state), (0x0d, e.voltage), (0x0e, e.temperature), (0x0f, e.fault)] {
         if res != Resolution::Ignore && present & (1 << reg) == 0 {
             return Err(ReplyError::Missing { id, register: reg });
         }
@@ -377,6 +383,13 @@ pub fn decode_reply(frame: &CanFdFrame, units: &JointUnits, expected: &QueryReso
             voltage_v: r.voltage as f64,
             temperature_c: r.temperature as f64,
             fault: r.fault,
+            home_state: (e.home_state != Resolution::Ignore).then_some(match r.home_state {
+                moteus_protocol::HomeState::Relative => HomeState::Relative,
+                moteus_protocol::HomeState::Rotor => HomeState::Rotor,
+                moteus_protocol::HomeState::Output => HomeState::Output,
+                // a value this build does not know: not trusted as homed
+                _ => HomeState::Relative,
+            }),
         },
     ))
 }

@@ -246,6 +246,7 @@ fn replies_decode_as_the_python_library_does() {
             voltage: asked("VOLTAGE"),
             temperature: asked("TEMPERATURE"),
             fault: asked("FAULT"),
+            home_state: asked("HOME_STATE"),
         };
         let (id, s) = decode_reply(&f, &JointUnits::new(-1), &expected).unwrap();
         assert_eq!(id as u64, r["parsed_id"].as_u64().unwrap());

@@ -29,7 +29,7 @@
 //! slow correction of the commanded height from the estimated one.
 
 use nalgebra::{Rotation3, Vector3};
-use quad_can::{Mode, PositionTarget, ServoCommand};
+use quad_can::{HomeState, Mode, PositionTarget, ServoCommand};
 use quad_config::{JOINTS_PER_LEG, JointId, LEGS, SERVOS, ServoId};
 use quad_dyn::{BaseMotion, BodyError, BodyInput, BodyMath, ExternalForce, ForceSharing, InverseDynamics, TimeScaling};
 use quad_kin::chassis::{ChassisState, FootWorld};
@@ -249,6 +249,8 @@ pub struct Controller {
     /// Servos seen in fault since the last `clear`: kept stopped.
     faulted: [bool; SERVOS],
     commanded_cycles: [u32; SERVOS],
+    /// Each servo's home state as it last reported it (none: not read).
+    home_states: [Option<HomeState>; SERVOS],
     /// Anything but a query sent since start.
     has_commanded: bool,
     seen_active: [bool; SERVOS],
@@ -370,6 +372,7 @@ impl Controller {
             rest_rpy: [0.0; 3],
             tracking_since: [None; SERVOS],
             commanded_cycles: [0; SERVOS],
+            home_states: [None; SERVOS],
             has_commanded: false,
             seen_active: [false; SERVOS],
             supply_low_cycles: [0; SERVOS],
@@ -429,6 +432,11 @@ impl Controller {
         self.last_foot_force = self.foot_force;
         self.foot_force = [[f64::NAN; 3]; LEGS];
         self.bus_errors += input.bus_errors.iter().map(|&n| n as u64).sum::<u64>();
+        for (h, s) in self.home_states.iter_mut().zip(&input.servos) {
+            if let (true, Some(st)) = (s.fresh, s.state) {
+                *h = st.home_state;
+            }
+        }
 
         // estimate (the feet bear the robot in every state but walking: it rests
         // on its folded legs; walking, the planned stance legs)
@@ -460,10 +468,15 @@ impl Controller {
                 }
             });
         }
-        if !matches!(self.state, State::Fault | State::Estop)
-            && let Some(cause) = self.check_safety(input)
-        {
-            self.enter_fault(cause, t);
+        self.count_replies(input);
+        if !matches!(self.state, State::Fault | State::Estop) {
+            if let Some(cause) = self.check_safety(input) {
+                self.enter_fault(cause, t);
+            }
+        } else if self.homed && self.reference_lost(input) {
+            // faulted or e-stopped, the servos are still watched: one power-cycled
+            // meanwhile has lost its output position, and the next stand homes first
+            self.homed = false;
         }
 
         // the state machine and the plan
@@ -532,13 +545,9 @@ impl Controller {
         }
     }
 
-    /// The controller's safety rules on this cycle's input.
-    fn check_safety(&mut self, input: &CycleInput) -> Option<FaultCause> {
-        let sf = &self.p.safety;
-        let map = &self.p.map;
-        for id in ServoId::all() {
-            let i = id.index();
-            let s = &input.servos[i];
+    /// Every cycle, in every state: each servo's missed replies, and whether it was seen under command.
+    fn count_replies(&mut self, input: &CycleInput) {
+        for (i, s) in input.servos.iter().enumerate() {
             self.misses[i] = if s.fresh { 0 } else { self.misses[i].saturating_add(1) };
             if let (true, Some(st)) = (s.fresh, s.state)
                 && matches!(st.mode, Mode::Position | Mode::ZeroVelocity)
@@ -546,6 +555,24 @@ impl Controller {
                 self.seen_active[i] = true;
             }
         }
+    }
+
+    /// A servo that may have lost its output position: silent for as long as
+    /// the loss rule allows, back stopped while it was commanded (a reboot), or
+    /// saying so itself (its home state).
+    fn reference_lost(&self, input: &CycleInput) -> bool {
+        input.servos.iter().enumerate().any(|(i, s)| {
+            let st = s.state.filter(|_| s.fresh);
+            self.misses[i] >= self.p.safety.missed_replies
+                || st.is_some_and(|st| matches!(st.mode, Mode::Stopped | Mode::Timeout) && self.seen_active[i] && self.commanded_cycles[i] >= ACTIVE_AFTER_CYCLES)
+                || st.and_then(|st| st.home_state).is_some_and(|h| h != HomeState::Output)
+        })
+    }
+
+    /// The controller's safety rules on this cycle's input.
+    fn check_safety(&mut self, input: &CycleInput) -> Option<FaultCause> {
+        let sf = &self.p.safety;
+        let map = &self.p.map;
         // a whole bus silent is the bus's failure, not its servos'
         for e in map.entries() {
             if self.misses[e.servo.index()] >= sf.missed_replies {
@@ -687,11 +714,16 @@ impl Controller {
                 self.state = State::Idle;
                 self.phase = Phase::None;
                 self.fault = None;
-                self.misses = [0; SERVOS];
+                // (the miss counts stand: a servo still silent faults again at once)
                 self.faulted = [false; SERVOS];
                 Ok(())
             }
             (Request::Stand, State::Idle) => {
+                // a servo that says it no longer knows its output position (power-cycled,
+                // re-flashed, swapped) is homed again, whatever this controller remembers
+                if self.homed && self.home_states.iter().any(|h| h.is_some_and(|h| h != HomeState::Output)) {
+                    self.homed = false;
+                }
                 if self.homed {
                     self.start_stand_up(t);
                 } else {

@@ -2,7 +2,7 @@
 //! (that is quad-sim's), just servos that reach their commands, so that every
 //! state, guard and fault rule can be driven deterministically and fast.
 
-use quad_can::{Mode, ServoCommand, ServoState};
+use quad_can::{HomeState, Mode, ServoCommand, ServoState};
 use quad_config::{SERVOS, ServoId};
 
 use crate::*;
@@ -35,6 +35,8 @@ pub struct KinematicPlant {
     pub knee_stop: [f64; 4],
     /// Joint angle the servo reports = q + offset (re-zeroing moves it).
     pub offset: [f64; SERVOS],
+    /// Register 0x00c: latched from the rotor at power-up, output once re-zeroed.
+    pub home_state: [HomeState; SERVOS],
     pub t: u64,
     pub seq: u32,
     pub request: Request,
@@ -63,6 +65,7 @@ impl KinematicPlant {
             stuck: [false; SERVOS],
             knee_stop: p.homing.knee_stop_rad,
             offset,
+            home_state: [HomeState::Rotor; SERVOS],
             t: 0,
             seq: 0,
             request: Request::None,
@@ -86,6 +89,7 @@ impl KinematicPlant {
                     voltage_v: self.voltage,
                     temperature_c: 30.0,
                     fault: self.fault[i],
+                    home_state: Some(self.home_state[i]),
                 }),
             };
         }
@@ -106,6 +110,7 @@ impl KinematicPlant {
             if let DiagAction::SetOutput { position_rev } = d.action {
                 let e = c.params().map.get(d.servo);
                 self.offset[d.servo.index()] = position_rev * std::f64::consts::TAU * e.direction as f64 - self.q[d.servo.index()];
+                self.home_state[d.servo.index()] = HomeState::Output;
             }
             DiagAck { seq: d.seq, ok: !self.refuse_diag }
         });

@@ -396,6 +396,49 @@ fn item4_a_velocity_beyond_the_gaits_reach_is_clamped_and_reported_never_ignored
 }
 
 #[test]
+fn item9_a_servo_power_cycled_during_an_estop_is_seen_and_the_next_stand_homes_first() {
+    use quad_can::HomeState;
+    let (mut c, mut p) = standing();
+    p.command(Request::Estop);
+    p.run(&mut c, 0.5);
+    assert!(c.homed());
+    // servo 4 loses power for 1 s and boots again: stopped, its output reference latched from the rotor
+    p.silent[4] = true;
+    p.run(&mut c, 1.0);
+    p.silent[4] = false;
+    p.mode[4] = quad_can::Mode::Stopped;
+    p.home_state[4] = HomeState::Rotor;
+    p.run(&mut c, 0.1);
+    assert_eq!(c.state(), State::Estop, "still e-stopped");
+    assert!(!c.homed(), "the loss was seen while e-stopped");
+    p.command(Request::Clear);
+    assert_eq!(p.cycle(&mut c).record.state, State::Idle);
+    p.command(Request::Stand);
+    assert_eq!(p.cycle(&mut c).record.state, State::Homing, "homing first, not a stand-up on a lost reference");
+    p.until(&mut c, State::Standing, 10.0);
+    assert!(c.homed());
+
+    // sat down and idle, homed: a servo whose home state says it lost its reference is homed again
+    p.command(Request::Sit);
+    p.until(&mut c, State::Idle, 10.0);
+    p.run(&mut c, 0.2);
+    p.home_state[7] = HomeState::Relative;
+    p.run(&mut c, 0.05);
+    p.command(Request::Stand);
+    assert_eq!(p.cycle(&mut c).record.state, State::Homing);
+
+    // a clear does not forget a servo that is still silent: it faults again at once
+    let (mut c, mut p) = standing();
+    p.command(Request::Estop);
+    p.run(&mut c, 0.2);
+    p.silent[2] = true;
+    p.run(&mut c, 0.5);
+    p.command(Request::Clear);
+    p.run(&mut c, 0.05);
+    assert_eq!(c.state(), State::Fault, "the silent servo is seen after the clear");
+}
+
+#[test]
 fn standing_a_low_rollover_coefficient_makes_the_weak_edges_feet_step_out_until_it_is_restored() {
     const LEAN_MPS2: f64 = 6.0;
     let (mut c, mut p) = standing();

@@ -10,7 +10,7 @@
 //! into the controller's types for replay.
 
 use iceoryx2::prelude::ZeroCopySend;
-use quad_can::{Mode, PositionTarget, ServoCommand, ServoState};
+use quad_can::{HomeState, Mode, PositionTarget, ServoCommand, ServoState};
 use quad_config::{LEGS, SERVOS, ServoId};
 use quad_control::{
     CommandResult, ConfKey, CycleInput, CycleOutput, CycleRecord, DiagAck, DiagAction, DiagRequest, FaultCause, Gait, ImuInput, OperatorCommand, PostureRequest, Refusal, Request, ServoInput, State,
@@ -23,7 +23,7 @@ compile_error!("the cycle frame's byte layout is little-endian");
 /// "QCYC": the first four bytes of every frame.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"QCYC");
 /// Bumped whenever the layout changes; a reader refuses any other.
-pub const VERSION: u32 = 2;
+pub const VERSION: u32 = 3;
 
 /// Types whose bytes are their value: `repr(C)`, numbers only, no padding
 /// (each checked by a size assertion below).
@@ -68,7 +68,9 @@ pub struct ServoIn {
     pub has_state: u8,
     pub mode: u8,
     pub fault: i8,
-    pub _pad: [u8; 4],
+    /// Register 0x00c: 0 not read, 1 relative, 2 rotor, 3 output.
+    pub home_state: u8,
+    pub _pad: [u8; 3],
 }
 pod!(ServoIn, 48);
 
@@ -392,7 +394,13 @@ impl CycleIn {
                 has_state: s.state.is_some() as u8,
                 mode: u8::from(st.mode),
                 fault: st.fault,
-                _pad: [0; 4],
+                home_state: match st.home_state {
+                    None => 0,
+                    Some(HomeState::Relative) => 1,
+                    Some(HomeState::Rotor) => 2,
+                    Some(HomeState::Output) => 3,
+                },
+                _pad: [0; 3],
             };
         }
         c.imu = ImuIn { attitude_wxyz: i.imu.attitude_wxyz, rate_rad_s: i.imu.rate_rad_s, accel_mps2: i.imu.accel_mps2, valid: i.imu.valid as u8, _pad: [0; 7] };
@@ -418,6 +426,13 @@ impl CycleIn {
                     voltage_v: s.voltage_v,
                     temperature_c: s.temperature_c,
                     fault: s.fault,
+                    home_state: match s.home_state {
+                        0 => None,
+                        1 => Some(HomeState::Relative),
+                        2 => Some(HomeState::Rotor),
+                        3 => Some(HomeState::Output),
+                        v => return Err(FrameError::Code { field: "servo home_state", value: v as u32 }),
+                    },
                 }),
                 v => return Err(FrameError::Code { field: "servo has_state", value: v as u32 }),
             };
@@ -855,6 +870,7 @@ mod tests {
                     voltage_v: 24.0,
                     temperature_c: 31.5,
                     fault: if k == 7 { 102u8 as i8 } else { 0 },
+                    home_state: [None, Some(HomeState::Relative), Some(HomeState::Rotor), Some(HomeState::Output)][k % 4],
                 }),
             };
         }

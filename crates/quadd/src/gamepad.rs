@@ -15,7 +15,7 @@
 //! | BACK (SELECT)      | `BTN_SELECT`          | home / stop (toggles)                      |
 //! | Y                  | `BTN_WEST`            | gait: trot ↔ crawl (at once if walking)    |
 //! | B                  | `BTN_EAST`            | e-stop                                     |
-//! | A                  | `BTN_SOUTH`           | clear (leave e-stop or fault for idle)     |
+//! | A, with RB held    | `BTN_SOUTH`           | clear (leave e-stop or fault for idle)     |
 //!
 //! **Why a deadman.** evdev reports changes only, and an F710 that goes out of
 //! radio range keeps its last values: silence says nothing. So walking needs
@@ -27,6 +27,10 @@
 //! leaves radio range *with RB held* reports RB held until it is back (and
 //! B with it is out of reach); keep a second e-stop (`quadd ctl estop`, the
 //! servos' power) within reach.
+//!
+//! **Why clear needs the deadman too.** A sits next to B on the pad: a thumb
+//! that slides from the e-stop onto it would turn the e-stop's damping into
+//! idle's stopped, limp servos. Alone, A does nothing.
 //!
 //! Sticks: the dead zone is a fraction of the half-range from the device's
 //! own `absinfo`; beyond it the reading rises continuously from 0 to ±1 and
@@ -232,7 +236,7 @@ impl Pad {
                     }
                     (EV_KEY, BTN_TR, 0) => self.release(out),
                     (EV_KEY, BTN_EAST, 1) => out.push(Action::Estop),
-                    (EV_KEY, BTN_SOUTH, 1) => out.push(Action::Mode(Request::Clear)),
+                    (EV_KEY, BTN_SOUTH, 1) if self.driving() => out.push(Action::Mode(Request::Clear)),
                     (EV_KEY, BTN_START, 1) => {
                         let up = matches!(view.state, State::Standing | State::StandingUp);
                         out.push(Action::Mode(if up { Request::Sit } else { Request::Stand }));
@@ -758,9 +762,17 @@ mod tests {
         p.input(&ev(EV_KEY, BTN_EAST, 1), 5, STANDING, &mut out);
         // a key's auto-repeat (value 2) is not a press
         p.input(&ev(EV_KEY, BTN_EAST, 2), 6, STANDING, &mut out);
+        // A alone (next to B): nothing; A with the deadman held: clear
         p.input(&ev(EV_KEY, BTN_SOUTH, 1), 7, STANDING, &mut out);
         use Action::*;
-        assert_eq!(out, [Mode(Request::Stand), Mode(Request::Sit), Mode(Request::Home), Mode(Request::Sit), Estop, Mode(Request::Clear)]);
+        assert_eq!(out, [Mode(Request::Stand), Mode(Request::Sit), Mode(Request::Home), Mode(Request::Sit), Estop]);
+        let estopped = View { state: State::Estop, target_height_m: 0.25 };
+        p.input(&ev(EV_KEY, BTN_TR, 1), 8, estopped, &mut out);
+        out.clear();
+        p.input(&ev(EV_KEY, BTN_SOUTH, 1), 9, estopped, &mut out);
+        assert_eq!(out, [Mode(Request::Clear)]);
+        p.input(&ev(EV_KEY, BTN_TR, 0), 9, estopped, &mut out);
+        out.clear();
         // Y switches the gait of the next walk
         out.clear();
         p.input(&ev(EV_KEY, BTN_WEST, 1), 10, STANDING, &mut out);
