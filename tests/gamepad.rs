@@ -109,7 +109,9 @@ fn the_deadman_its_release_and_the_device_lost_stop_walking_and_keep_standing() 
     let mut runs = kinds.clone();
     runs.dedup();
     use request::*;
-    assert_eq!(runs, [STAND, WALK, STOP, WALK, STOP, ESTOP, CLEAR, HOME, SIT], "{kinds:?}");
+    // (the deadman pressed again for the clear sends the stick's walk, refused while e-stopped,
+    // and its release a stop, refused while idle)
+    assert_eq!(runs, [STAND, WALK, STOP, WALK, STOP, ESTOP, WALK, CLEAR, STOP, HOME, SIT], "{kinds:?}");
     let at = |k: u8, n: usize| cmds.iter().filter(|c| c.1 == k).nth(n).unwrap();
     // the sticks alone (4.8 s) did nothing: the first walk is the deadman's press, full forward
     let w = at(WALK, 0);
@@ -120,7 +122,7 @@ fn the_deadman_its_release_and_the_device_lost_stop_walking_and_keep_standing() 
     // released at 6.0 s and unplugged at 7.0 s: a stop each
     assert!((at(STOP, 0).3 - 6.0).abs() < 0.01 && (at(STOP, 1).3 - 7.0).abs() < 0.01, "{cmds:?}");
     // found again at 7.5 s with the sticks moving but the deadman not pressed again: no walk
-    assert!(!cmds.iter().any(|c| c.1 == WALK && c.3 > 7.0), "{cmds:?}");
+    assert!(!cmds.iter().any(|c| c.1 == WALK && c.3 > 7.0 && c.3 < 8.8), "{cmds:?}");
     // walking while RB is held; after the loss's stop the feet step home and it stands
     assert_eq!(state_at(&f, 5.5), "walking");
     let stood = v["transitions"].as_array().unwrap().iter().find(|t| t["from"] == "walking" && t["to"] == "standing").expect("stood after walking");

@@ -185,14 +185,23 @@ fn killed_with_sigkill_while_standing_the_servos_fall_into_timeout_damping_and_a
     assert!(paths.iter().all(|p| p.starts_with("/dev/pts/")), "{paths:?}");
     // the daemon over those fdcanusbs, as on hardware: the configuration on disk, idle until the scenario asks
     let sc = scenario("hw.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n");
-    let mut daemon =
-        quadd().arg("run").arg("--config").arg(vm_tolerant_config()).args(["--fdcanusb", &paths.join(","), "--scenario"]).arg(&sc).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
-    let lines = lines_of(daemon.stdout.take().unwrap());
     let mut seen = Vec::new();
-    let r = wait_for(&lines, "standing_up → standing", Duration::from_secs(20), &mut seen);
-    std::thread::sleep(Duration::from_millis(200));
-    kill(&mut daemon, libc::SIGKILL);
-    daemon.wait().unwrap();
+    // (a stalled VM can fault homing's diagnostic exchange over the ptys: up to three starts)
+    let mut r = Err(String::new());
+    for _ in 0..3 {
+        let mut daemon =
+            quadd().arg("run").arg("--config").arg(vm_tolerant_config()).args(["--fdcanusb", &paths.join(","), "--scenario"]).arg(&sc).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+        let lines = lines_of(daemon.stdout.take().unwrap());
+        seen.clear();
+        r = wait_for(&lines, "standing_up → standing", Duration::from_secs(20), &mut seen);
+        std::thread::sleep(Duration::from_millis(200));
+        kill(&mut daemon, libc::SIGKILL);
+        daemon.wait().unwrap();
+        if r.is_ok() {
+            break;
+        }
+        eprintln!("killed_with_sigkill…: a start failed, retrying:\n{}", seen.join("\n"));
+    }
     if let Err(e) = r {
         kill(&mut server, libc::SIGTERM);
         server.wait().unwrap();
@@ -359,11 +368,23 @@ fn item1_an_exit_in_estop_and_a_second_signal_leave_every_servo_damping_not_limp
         assert!(t0.elapsed() < Duration::from_secs(2), "ended at once: {:?}", t0.elapsed());
         Ok(serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap())
     };
+    // (a stalled VM can fault homing's diagnostic exchange over the ptys: up to three starts)
+    let retried = |name: &str, text: &str, wait: &str, signals: usize| {
+        let mut r = run(name, text, wait, signals);
+        for _ in 0..2 {
+            match &r {
+                Err(e) => eprintln!("{name}: a start failed, retrying:\n{e}"),
+                Ok(_) => break,
+            }
+            r = run(name, text, wait, signals);
+        }
+        r
+    };
     // e-stopped, then SIGTERM: the exit keeps the e-stop's damping
-    let estop = run("hw-estop.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n[[at]]\nt = 4.5\ndo = \"estop\"\n", "→ estop", 1);
+    let estop = retried("hw-estop.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n[[at]]\nt = 4.5\ndo = \"estop\"\n", "→ estop", 1);
     let after_estop = modes(&paths);
     // standing, then two SIGTERMs: the second gives up the sit-down and damps at once
-    let twice = run("hw-twice.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n", "standing_up → standing", 2);
+    let twice = retried("hw-twice.toml", "duration = 60.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n", "standing_up → standing", 2);
     let after_twice = modes(&paths);
     kill(&mut server, libc::SIGTERM);
     server.wait().unwrap();
