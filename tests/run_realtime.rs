@@ -189,8 +189,16 @@ fn killed_with_sigkill_while_standing_the_servos_fall_into_timeout_damping_and_a
     // (a stalled VM can fault homing's diagnostic exchange over the ptys: up to three starts)
     let mut r = Err(String::new());
     for _ in 0..3 {
-        let mut daemon =
-            quadd().arg("run").arg("--config").arg(vm_tolerant_config()).args(["--fdcanusb", &paths.join(","), "--scenario"]).arg(&sc).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+        let mut daemon = quadd()
+            .arg("run")
+            .arg("--config")
+            .arg(vm_tolerant_config())
+            .args(["--allow", "no-imu", "--fdcanusb", &paths.join(","), "--scenario"])
+            .arg(&sc)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
         let lines = lines_of(daemon.stdout.take().unwrap());
         seen.clear();
         r = wait_for(&lines, "standing_up → standing", Duration::from_secs(20), &mut seen);
@@ -211,7 +219,8 @@ fn killed_with_sigkill_while_standing_the_servos_fall_into_timeout_damping_and_a
     std::thread::sleep(Duration::from_millis(300));
     // item 2: a daemon restarted (as systemd's Restart= does) only listens until
     // an operator acts: the servos stay in the firmware's timeout damping
-    let mut again = quadd().arg("run").arg("--config").arg(vm_tolerant_config()).args(["--fdcanusb", &paths.join(",")]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let mut again =
+        quadd().arg("run").arg("--config").arg(vm_tolerant_config()).args(["--allow", "no-imu", "--fdcanusb", &paths.join(",")]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
     let again_lines = lines_of(again.stdout.take().unwrap());
     let r = wait_for(&again_lines, "on the real-time loop", Duration::from_secs(20), &mut seen);
     std::thread::sleep(Duration::from_millis(1500));
@@ -346,7 +355,7 @@ fn item1_an_exit_in_estop_and_a_second_signal_leave_every_servo_damping_not_limp
             .arg("run")
             .arg("--config")
             .arg(vm_tolerant_config())
-            .args(["--fdcanusb", &devices, "--scenario"])
+            .args(["--allow", "no-imu", "--fdcanusb", &devices, "--scenario"])
             .arg(&sc)
             .arg("--summary-json")
             .arg(&out)
@@ -394,4 +403,44 @@ fn item1_an_exit_in_estop_and_a_second_signal_leave_every_servo_damping_not_limp
     assert!(matches!(twice["final_state"].as_str(), Some("standing" | "sitting_down")), "{twice}");
     assert!(after_estop.iter().all(|&(_, m)| m == Mode::ZeroVelocity), "damping (mode 12) after an e-stopped exit: {after_estop:?}");
     assert!(after_twice.iter().all(|&(_, m)| m == Mode::ZeroVelocity), "damping (mode 12) after a second signal: {after_twice:?}");
+}
+
+#[test]
+fn item8_a_hardware_run_without_an_imu_or_real_time_is_refused_unless_named() {
+    let _rt = rt_lock();
+    let mut server = quadd().args(["sim", "serve", "--per-bus", "--seconds", "60"]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let paths = pty_paths(&mut server);
+    let devices = paths.join(",");
+    let sc = scenario("hw-refuse.toml", "duration = 3.0\n[[at]]\nt = 0.2\ndo = \"stand\"\n");
+    let run = |extra: &[&str], unprivileged: bool| {
+        let mut c = quadd();
+        c.arg("run").arg("--config").arg(vm_tolerant_config()).args(["--fdcanusb", &devices]).args(extra).arg("--scenario").arg(&sc);
+        if unprivileged {
+            assert!(common::as_unprivileged(&mut c));
+            c.env("QUAD_IPC_ROOT", common::shared_dir("quadd-ipc-nobody"));
+        }
+        let o = c.output().unwrap();
+        (o.status.code(), String::from_utf8_lossy(&o.stdout).to_string(), String::from_utf8_lossy(&o.stderr).to_string())
+    };
+    // fdcanusb has no IMU: refused, naming the override, nothing moved
+    let (code, out, err) = run(&[], false);
+    let no_imu = (code, err.contains("no IMU") && err.contains("--allow no-imu"), out.contains("homing"));
+    // --no-rt on hardware: refused
+    let (code2, out2, err2) = run(&["--allow", "no-imu", "--no-rt"], false);
+    let no_rt = (code2, err2.contains("--allow no-realtime"), out2.contains("homing"));
+    // an operator's own login (no CAP_SYS_NICE, RLIMIT_RTPRIO 0): SCHED_FIFO refused, so the run is
+    let switched = unsafe { libc::geteuid() } == 0;
+    let refused_fifo = switched.then(|| {
+        common::open_to_all(&paths);
+        let (code, out, err) = run(&["--allow", "no-imu"], true);
+        (code, err.contains("SCHED_FIFO") && err.contains("--allow no-realtime"), out.contains("homing"), err)
+    });
+    kill(&mut server, libc::SIGTERM);
+    server.wait().unwrap();
+    assert_eq!(no_imu, (Some(1), true, false), "{err}");
+    assert_eq!(no_rt, (Some(1), true, false), "{err2}");
+    match refused_fifo {
+        Some((code, named, moved, err)) => assert_eq!((code, named, moved), (Some(1), true, false), "{err}"),
+        None => quad_can::test_support::skip("run_realtime::item8… (as an unprivileged user)", "the tests do not run as root: no user to switch to", false),
+    }
 }

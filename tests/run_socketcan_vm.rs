@@ -111,7 +111,7 @@ fn inside_vm_the_daemon_provisions_homes_and_faults_over_vcan() {
     // fresh servos: the check refuses them, naming a servo and a key
     let scenario = "/tmp/vm-stand.toml";
     std::fs::write(scenario, "duration = 14.0\n[[at]]\nt = 0.5\ndo = \"stand\"\n").unwrap();
-    let run = ["run", "--config", &config, "--socketcan", &devices, "--rate", "50", "--no-rt", "--scenario", scenario, "--summary-json", "/tmp/vm-run.json"];
+    let run = ["run", "--config", &config, "--socketcan", &devices, "--rate", "50", "--no-rt", "--allow", "no-realtime,no-imu", "--scenario", scenario, "--summary-json", "/tmp/vm-run.json"];
     let (code, _, err) = quadd(&run);
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("servo 11") && err.contains("quadd servos provision"), "{err}");

@@ -66,3 +66,48 @@ pub fn rt_lock() -> std::sync::MutexGuard<'static, ()> {
     static L: std::sync::Mutex<()> = std::sync::Mutex::new(());
     L.lock().unwrap_or_else(|e| e.into_inner())
 }
+
+/// The uid and gid an unprivileged child runs as (nobody, nogroup).
+pub const SPARE_ID: u32 = 65534;
+
+/// Makes `c` run as an unprivileged user — what an operator's own login, or a
+/// unit without its limits, is: no supplementary groups, uid and gid
+/// `SPARE_ID`, RLIMIT_RTPRIO 0 (no SCHED_FIFO) — by dropping privileges in the
+/// forked child before exec. `false` (nothing changed) when this test process
+/// is not root and so cannot switch users.
+pub fn as_unprivileged(c: &mut std::process::Command) -> bool {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        return false;
+    }
+    // SAFETY: the closure only makes async-signal-safe system calls between fork and exec.
+    unsafe {
+        c.pre_exec(|| {
+            let none = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+            let ok = libc::setrlimit(libc::RLIMIT_RTPRIO, &none) == 0
+                && libc::setgroups(0, std::ptr::null()) == 0
+                && libc::setresgid(SPARE_ID, SPARE_ID, SPARE_ID) == 0
+                && libc::setresuid(SPARE_ID, SPARE_ID, SPARE_ID) == 0;
+            if ok { Ok(()) } else { Err(std::io::Error::last_os_error()) }
+        });
+    }
+    true
+}
+
+/// Lets anyone open these files (the simulator's ptys, for an unprivileged child).
+pub fn open_to_all(paths: &[String]) {
+    use std::os::unix::fs::PermissionsExt;
+    for p in paths {
+        std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o666)).unwrap();
+    }
+}
+
+/// A directory anyone may write (an IPC root an unprivileged child can use).
+pub fn shared_dir(name: &str) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let d = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::set_permissions(&d, std::fs::Permissions::from_mode(0o1777)).unwrap();
+    d
+}

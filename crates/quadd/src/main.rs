@@ -113,6 +113,11 @@ enum Command {
         log: Option<PathBuf>,
         #[command(flatten)]
         log_opts: LogOpts,
+        /// On hardware, what this run may go without, each named (otherwise it is refused):
+        /// `no-realtime` (SCHED_FIFO, mlockall or CPU pinning refused, or --no-rt),
+        /// `no-imu` (SocketCAN and fdcanusb have none: tilt is never checked).
+        #[arg(long, value_delimiter = ',', value_enum)]
+        allow: Vec<rt_run::Degraded>,
         #[command(flatten)]
         pad: PadArgs,
         #[command(flatten)]
@@ -413,7 +418,7 @@ fn main() -> ExitCode {
         Command::Gamepad { command: GamepadCommand::Check { file, config, json } } => load_config(config.as_deref(), true).and_then(|c| gamepad::check_recording(&c, &file, json)).map(|t| (t, true)),
         #[cfg(not(feature = "sim"))]
         Command::Run { sim, lockstep, .. } if sim || lockstep => Err(NO_SIM.into()),
-        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, pi3hat, rate, rt, scenario, summary_json, quiet, log, log_opts, pad, ipc } => {
+        Command::Run { config, sim: _, lockstep, socketcan, fdcanusb, pi3hat, rate, rt, scenario, summary_json, quiet, log, log_opts, allow, pad, ipc } => {
             if lockstep {
                 #[cfg(not(feature = "sim"))]
                 unreachable!("refused above");
@@ -426,7 +431,7 @@ fn main() -> ExitCode {
                     (_, _, true) => rt_run::Link::Pi3hat,
                     _ => rt_run::Link::Sim,
                 };
-                rt_run::run(rt_run::RtOptions { config, scenario, summary_json, quiet, link, rate_hz: rate, rt: rt.setup(), ipc, log, log_options: log_opts.options(), gamepad: pad.source() })
+                rt_run::run(rt_run::RtOptions { config, scenario, summary_json, quiet, link, rate_hz: rate, rt: rt.setup(), ipc, log, log_options: log_opts.options(), gamepad: pad.source(), allow })
                     .map(|t| (t, true))
             }
         }

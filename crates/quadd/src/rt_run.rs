@@ -111,6 +111,17 @@ pub struct RtOptions {
     pub log_options: quad_telemetry::log::LogOptions,
     /// The operator's gamepad (a device, or a recording played from the start).
     pub gamepad: Option<crate::gamepad::PadChoice>,
+    /// What a hardware run may go without (`--allow`).
+    pub allow: Vec<Degraded>,
+}
+
+/// What a hardware run can be without, and runs without only when named.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Degraded {
+    /// The loop without SCHED_FIFO, mlockall or its CPU: late cycles, page faults.
+    NoRealtime,
+    /// No IMU (SocketCAN, fdcanusb): the attitude taken as level, tilt never checked.
+    NoImu,
 }
 
 /// What the simulator's thread is asked to do.
@@ -221,10 +232,11 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     }
     let buses = map.buses();
     params.period_s = 1.0 / rate;
-    if hardware && !matches!(opts.link, Link::Pi3hat) {
+    let no_imu = hardware && !matches!(opts.link, Link::Pi3hat);
+    if no_imu {
         params.imu_available = false;
-        eprintln!("warning: no IMU on this transport (the pi3hat has one: --pi3hat): the attitude is taken as level and tilt is not checked");
     }
+    let realtime_optional = !hardware || opts.allow.contains(&Degraded::NoRealtime);
     let period_ns = (1e9 / rate).round() as u64;
     let frames = opts.log.as_ref().map(|_| Arc::new(ArrayQueue::new(2048)));
     let mb = Arc::new(Mailboxes {
@@ -295,6 +307,23 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         }
         return Err(e);
     }
+    // what a hardware run would go without is named by the operator, or the run is refused
+    let flag = match &opts.link {
+        Link::SocketCan(_) => "--socketcan",
+        Link::Fdcanusb(_) => "--fdcanusb",
+        _ => "--pi3hat",
+    };
+    if no_imu {
+        if !opts.allow.contains(&Degraded::NoImu) {
+            return Err(format!(
+                "{flag}: no IMU on this transport (the pi3hat has one): the attitude would be taken as level and a fall never seen (tilt is not checked); nothing was moved. `--allow no-imu` runs without it"
+            ));
+        }
+        eprintln!("warning: no IMU on this transport (--allow no-imu): the attitude is taken as level and tilt is not checked");
+    }
+    if !realtime_optional && (opts.rt.fifo_priority.is_none() || !opts.rt.lock_memory) {
+        return Err(format!("{flag} with --no-rt: the loop would run without SCHED_FIFO and mlockall; nothing was moved. `--allow no-realtime` runs so"));
+    }
     let stand_height = params.stand.height_m;
     let mut score = Score::new(&scenario.world, stand_height);
     let max_velocity = params.bounds.iter().map(|b| b.velocity_rad_s).fold(0.0, f64::max);
@@ -317,6 +346,10 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
                 let _ = h.join();
             }
             return Err(format!("no operator commands over IPC, and no scenario or gamepad: {e}"));
+        }
+        // on hardware the IPC is the e-stop every operator can reach: no run without it
+        Err(e) if hardware => {
+            return Err(format!("no operator commands over IPC, so no `quadd ctl estop`: {e}; nothing was moved"));
         }
         Err(e) => {
             eprintln!("warning: no operator commands over IPC: {e}");
@@ -365,6 +398,11 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         .name("rt".into())
         .spawn(move || -> Result<LoopOutcome, String> {
             let (warnings, done) = prepare_thread(&rt);
+            // nothing moves on hardware with a loop that is not real-time, unless named
+            if !realtime_optional && !warnings.is_empty() {
+                let why: Vec<&str> = warnings.iter().map(|w| w.strip_prefix("warning: ").unwrap_or(w)).collect();
+                return Err(format!("the loop cannot be real-time here — {}; nothing was moved. `--allow no-realtime` runs without it", why.join("; ")));
+            }
             // the state bus's publisher lives on this thread (iceoryx2 ports are not Send)
             let mut bus_pub = match crate::ipc::StateBus::open(&ipc_args) {
                 Ok(b) => Some(b),
