@@ -444,3 +444,45 @@ fn item8_a_hardware_run_without_an_imu_or_real_time_is_refused_unless_named() {
         None => quad_can::test_support::skip("run_realtime::item8… (as an unprivileged user)", "the tests do not run as root: no user to switch to", false),
     }
 }
+
+#[test]
+fn item7_while_the_daemon_runs_no_other_command_can_drive_its_buses() {
+    let _rt = rt_lock();
+    let mut server = quadd().args(["sim", "serve", "--per-bus", "--seconds", "60"]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let paths = pty_paths(&mut server);
+    let devices = paths.join(",");
+    let sc = scenario("hw-held.toml", "duration = 30.0\n");
+    let mut daemon = quadd()
+        .arg("run")
+        .arg("--config")
+        .arg(vm_tolerant_config())
+        .args(["--allow", "no-imu", "--fdcanusb", &devices, "--scenario"])
+        .arg(&sc)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let lines = lines_of(daemon.stdout.take().unwrap());
+    let mut seen = Vec::new();
+    let up = wait_for(&lines, "on the real-time loop", Duration::from_secs(20), &mut seen);
+    std::thread::sleep(Duration::from_millis(300));
+    let refused = |args: &[&str]| {
+        let o = quadd().args(args).output().unwrap();
+        (o.status.success(), String::from_utf8_lossy(&o.stderr).to_string() + &String::from_utf8_lossy(&o.stdout))
+    };
+    let second = refused(&["run", "--config", &vm_tolerant_config().display().to_string(), "--allow", "no-imu", "--fdcanusb", &devices, "--scenario", &sc.display().to_string()]);
+    let provision = refused(&["servos", "provision", "--fdcanusb", &devices, "--dry-run"]);
+    let jog = refused(&["servos", "jog", "--yes", "--servo", "13", "--fdcanusb", &devices]);
+    kill(&mut daemon, libc::SIGTERM);
+    let st = daemon.wait().unwrap();
+    // and once it has ended, the buses are free again
+    let after = refused(&["servos", "provision", "--fdcanusb", &devices, "--dry-run"]);
+    kill(&mut server, libc::SIGTERM);
+    server.wait().unwrap();
+    up.unwrap();
+    assert!(st.success(), "{st:?}");
+    for (what, (ok, text)) in [("a second run", second), ("servos provision", provision), ("servos jog", jog)] {
+        assert!(!ok && text.contains("in use by another program"), "{what}: {text}");
+    }
+    assert!(after.0, "free after the daemon: {}", after.1);
+}

@@ -42,6 +42,13 @@ pub struct FdcanusbTransport {
     line: [u8; MAX_LINE_LENGTH + 8],
 }
 
+impl Drop for Port {
+    fn drop(&mut self) {
+        // (the kernel drops the flock with the descriptor; the tty's exclusivity outlives it on some drivers)
+        crate::lock::tty_exclusive(&self.file, false);
+    }
+}
+
 /// Puts a terminal into raw mode (no echo, no line editing, 8 bits).
 fn make_raw(file: &File, path: &str) -> Result<(), TransportError> {
     let fd = file.as_raw_fd();
@@ -79,6 +86,9 @@ impl FdcanusbTransport {
                 .custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK)
                 .open(path)
                 .map_err(|e| TransportError::Io { context: format!("opening fdcanusb {path}"), source: e })?;
+            // one program at a time on a bus (lock.rs)
+            crate::lock::flock_exclusive(&file, &format!("fdcanusb {path}"))?;
+            crate::lock::tty_exclusive(&file, true);
             make_raw(&file, path)?;
             ports.push(Port { bus, path: path.into(), file, checksum, rx: Vec::with_capacity(4096), stats: LineStats::default(), gone: false });
         }

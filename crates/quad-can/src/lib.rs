@@ -17,6 +17,7 @@ pub mod cycle;
 pub mod diagnostic;
 pub mod fdcanusb;
 pub mod fuzzing;
+pub mod lock;
 pub mod pi3hat;
 pub mod plan;
 pub mod protocol;

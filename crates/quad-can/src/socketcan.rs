@@ -17,6 +17,8 @@ struct Port {
     bus: u8,
     interface: String,
     socket: CanFdSocket,
+    /// This process's claim on the interface (lock.rs).
+    _lock: crate::lock::InterfaceLock,
 }
 
 /// CAN-FD over Linux SocketCAN.
@@ -42,9 +44,10 @@ impl SocketCanTransport {
         let mut ports = Vec::new();
         for &(bus, name) in interfaces {
             let socket = CanFdSocket::open(name).map_err(|e| open_error(name, e))?;
+            let lock = crate::lock::claim_interface(name)?;
             socket.set_nonblocking(true).map_err(|e| TransportError::Io { context: format!("{name}: non-blocking"), source: e })?;
             socket.set_error_filter_accept_all().map_err(|e| TransportError::Io { context: format!("{name}: error filter"), source: e })?;
-            ports.push(Port { bus, interface: name.into(), socket });
+            ports.push(Port { bus, interface: name.into(), socket, _lock: lock });
         }
         let bus_ids = ports.iter().map(|p| p.bus).collect();
         Ok(SocketCanTransport { ports, bus_ids, epoch: Instant::now(), next: 0 })

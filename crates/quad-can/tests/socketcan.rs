@@ -129,6 +129,10 @@ fn inside_vm_cycles_over_vcan() {
     // a servo that is not there: missing, and the deadline holds
     let mut absent = specs.clone();
     absent.push(ServoSpec { address: ServoAddress { bus: 1, id: 99 }, units: JointUnits::new(1) });
+    // one transport at a time claims the interfaces (lock.rs): a second open while the first lives is refused
+    let refused = SocketCanTransport::open(&names).err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(refused.contains("in use by another program"), "{refused}");
+    drop(bus);
     let t = SocketCanTransport::open(&names).unwrap();
     let mut bus2 = ServoBus::new(t, absent, limits, QueryResolutions::default()).unwrap();
     let now = bus2.transport.now();
