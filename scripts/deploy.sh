@@ -43,20 +43,30 @@ if [ "$build" = 1 ]; then
     run env RUSTC=/usr/bin/rustc /usr/bin/cargo build --release --target "$target" -p quadd
   fi
 fi
-stage=/tmp/quad-deploy
-files=("$bin" config/quad_v2.toml config/quad_v2.urdf deploy/systemd/quadd.service deploy/systemd/quadd-logger.service deploy/udev/99-quad.rules)
-run ssh "$host" "mkdir -p $stage"
+files=("$bin" config/quad_v2.toml config/quad_v2.urdf deploy/systemd/quadd.service deploy/systemd/quadd-logger.service deploy/udev/99-quad.rules deploy/sudoers/quad)
+# a fresh private directory on the Pi (mktemp -d: 0700, ours), never a fixed /tmp path
+# another local user could have made first and filled with a unit or rule of their own
+if [ "$dry" = 0 ]; then
+  stage=$(ssh "$host" 'd=$(mktemp -d /tmp/quad-deploy.XXXXXXXX) && [ "$(stat -c %u:%a "$d")" = "$(id -u):700" ] && echo "$d"')
+  [ -n "$stage" ] || { echo "deploy: could not make a private staging directory on $host" >&2; exit 1; }
+else
+  stage=/tmp/quad-deploy.XXXXXXXX
+  echo "+ ssh $host mktemp -d /tmp/quad-deploy.XXXXXXXX  (checked: ours, mode 0700)"
+fi
 run scp "${files[@]}" "$host:$stage/"
 run ssh "$host" "set -e
-  id quad > /dev/null 2>&1 || sudo useradd --system --home /var/lib/quad --groups spi,gpio,input,dialout quad
+  for g in spi gpio dialout quad-gamepad quad-operators; do getent group \$g > /dev/null || sudo groupadd --system \$g; done
+  id quad > /dev/null 2>&1 || sudo useradd --system --home /var/lib/quad --groups spi,gpio,dialout,quad-gamepad,quad-operators quad
   sudo install -m 0755 $stage/quadd /usr/bin/quadd
   sudo install -d /etc/quad
   [ -e /etc/quad/quad_v2.toml ] || sudo install -m 0644 $stage/quad_v2.toml /etc/quad/quad_v2.toml
   sudo install -m 0644 $stage/quad_v2.urdf /etc/quad/quad_v2.urdf
   sudo install -m 0644 $stage/quadd.service $stage/quadd-logger.service /etc/systemd/system/
   sudo install -m 0644 $stage/99-quad.rules /etc/udev/rules.d/
+  sudo visudo -cf $stage/quad && sudo install -m 0440 $stage/quad /etc/sudoers.d/quad
   sudo udevadm control --reload-rules && sudo udevadm trigger
   sudo systemctl daemon-reload
   sudo systemctl enable quadd.service quadd-logger.service
   sudo systemctl restart quadd.service quadd-logger.service
+  rm -rf $stage
   /usr/bin/quadd doctor --config /etc/quad/quad_v2.toml || true"

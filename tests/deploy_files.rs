@@ -85,10 +85,12 @@ fn systemd_finds_nothing_wrong_with_the_units_and_the_deploy_script_ships_every_
     let o = Command::new("bash").arg(root().join("scripts/deploy.sh")).args(["--dry-run", "--no-build", "robot.invalid"]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let plan = String::from_utf8_lossy(&o.stdout);
-    for f in ["config/quad_v2.toml", "config/quad_v2.urdf", "deploy/systemd/quadd.service", "deploy/systemd/quadd-logger.service", "deploy/udev/99-quad.rules"] {
+    for f in ["config/quad_v2.toml", "config/quad_v2.urdf", "deploy/systemd/quadd.service", "deploy/systemd/quadd-logger.service", "deploy/udev/99-quad.rules", "deploy/sudoers/quad"] {
         assert!(plan.contains(f) && root().join(f).exists(), "{f}: {plan}");
     }
     assert!(plan.contains("systemctl restart quadd.service"), "{plan}");
+    // staged in a fresh private directory, never a fixed path another user could make first
+    assert!(plan.contains("mktemp -d") && !plan.contains("/tmp/quad-deploy/"), "{plan}");
     if Command::new("systemd-analyze").arg("--version").output().is_err() {
         eprintln!("note: no systemd-analyze on this machine: the units were checked by the tests above only");
         return;

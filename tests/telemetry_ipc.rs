@@ -374,3 +374,75 @@ fn item10_a_log_never_overwrites_and_a_recording_directory_keeps_within_its_cap(
     }
     assert_ne!(names[0], names[1]);
 }
+
+#[test]
+fn item6_an_operator_logged_in_as_themself_can_e_stop_and_a_stranger_cannot() {
+    let _rt = rt_lock();
+    let inst = instance();
+    // the daemon as its own user (root here), its IPC root private to it, the operators' group `nogroup`
+    let root = common::shared_dir("quadd-ipc-item6").join("iceoryx2");
+    let sum = dir().join("item6.json");
+    let sc = dir().join("item6.toml");
+    std::fs::write(&sc, "duration = 20.0\n[[at]]\nt = 0.3\ndo = \"stand\"\n").unwrap();
+    let mut dm = quadd(&inst)
+        .args(["run", "--sim", "--quiet", "--config"])
+        .arg(vm_tolerant_config())
+        .arg("--scenario")
+        .arg(&sc)
+        .arg("--summary-json")
+        .arg(&sum)
+        .env("QUAD_IPC_ROOT", &root)
+        .env("QUAD_OPERATORS_GROUP", "nogroup")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let as_who = |uid: u32, gid: u32, args: &[&str]| -> Option<(bool, String)> {
+        let mut c = quadd(&inst);
+        c.arg("ctl").args(args).env("QUAD_IPC_ROOT", &root);
+        if !common::as_user(&mut c, uid, gid) {
+            return None;
+        }
+        let o = c.output().unwrap();
+        Some((o.status.success(), String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr)))
+    };
+    let standing = state_becomes_at(&inst, &root, "standing", Duration::from_secs(15));
+    // someone outside the operators' group: neither iceoryx2 nor the socket
+    let stranger = as_who(65533, 65533, &["estop"]);
+    let still = state_at_root(&inst, &root);
+    // an operator (group nogroup): the e-stop reaches the daemon; other commands point at sudo
+    let operator = as_who(common::SPARE_ID, common::SPARE_ID, &["estop"]);
+    let stopped = state_becomes_at(&inst, &root, "estop", Duration::from_secs(3));
+    let stand = as_who(common::SPARE_ID, common::SPARE_ID, &["stand"]);
+    signal(&dm, libc::SIGTERM);
+    assert!(wait_with_timeout(&mut dm, 40).success());
+    let Some(operator) = operator else {
+        return quad_can::test_support::skip("telemetry_ipc::item6… (a second user)", "the tests do not run as root: no user to switch to", false);
+    };
+    assert!(standing, "stood up");
+    let stranger = stranger.unwrap();
+    assert!(!stranger.0 && stranger.1.contains("Permission denied"), "a stranger is refused: {}", stranger.1);
+    assert_eq!(still, "standing", "and nothing happened");
+    assert!(operator.0 && operator.1.contains("accepted: e-stop"), "{}", operator.1);
+    assert!(stopped, "e-stopped: {}", summary(&sum)["transitions"]);
+    let stand = stand.unwrap();
+    assert!(!stand.0 && stand.1.contains("sudo -u quad"), "{}", stand.1);
+    assert_eq!(summary(&sum)["final_state"], "estop");
+}
+
+fn state_at_root(inst: &str, root: &Path) -> String {
+    let o = quadd(inst).args(["top", "--once", "--json"]).env("QUAD_IPC_ROOT", root).output().unwrap();
+    let top: Value = serde_json::from_slice(&o.stdout).unwrap_or(Value::Null);
+    top["state"].as_str().unwrap_or("?").to_string()
+}
+
+fn state_becomes_at(inst: &str, root: &Path, want: &str, within: Duration) -> bool {
+    let t0 = Instant::now();
+    while t0.elapsed() < within {
+        if state_at_root(inst, root) == want {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    false
+}

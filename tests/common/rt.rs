@@ -76,6 +76,11 @@ pub const SPARE_ID: u32 = 65534;
 /// forked child before exec. `false` (nothing changed) when this test process
 /// is not root and so cannot switch users.
 pub fn as_unprivileged(c: &mut std::process::Command) -> bool {
+    as_user(c, SPARE_ID, SPARE_ID)
+}
+
+/// As `as_unprivileged`, as uid `uid` with primary group `gid` and no other.
+pub fn as_user(c: &mut std::process::Command, uid: u32, gid: u32) -> bool {
     use std::os::unix::process::CommandExt;
     // SAFETY: geteuid has no preconditions.
     if unsafe { libc::geteuid() } != 0 {
@@ -83,12 +88,9 @@ pub fn as_unprivileged(c: &mut std::process::Command) -> bool {
     }
     // SAFETY: the closure only makes async-signal-safe system calls between fork and exec.
     unsafe {
-        c.pre_exec(|| {
+        c.pre_exec(move || {
             let none = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
-            let ok = libc::setrlimit(libc::RLIMIT_RTPRIO, &none) == 0
-                && libc::setgroups(0, std::ptr::null()) == 0
-                && libc::setresgid(SPARE_ID, SPARE_ID, SPARE_ID) == 0
-                && libc::setresuid(SPARE_ID, SPARE_ID, SPARE_ID) == 0;
+            let ok = libc::setrlimit(libc::RLIMIT_RTPRIO, &none) == 0 && libc::setgroups(0, std::ptr::null()) == 0 && libc::setresgid(gid, gid, gid) == 0 && libc::setresuid(uid, uid, uid) == 0;
             if ok { Ok(()) } else { Err(std::io::Error::last_os_error()) }
         });
     }

@@ -39,7 +39,11 @@
 //!
 //! Stale resources of a killed process (kill -9) are removed when a node
 //! starts (iceoryx2's dead-node cleanup, also run explicitly). The root
-//! directory (default `/tmp/iceoryx2`) is `--ipc-root` or `QUAD_IPC_ROOT`;
+//! directory is `--ipc-root` or `QUAD_IPC_ROOT`, else the package's
+//! `/run/quad/iceoryx2` where it exists (clients on the robot find the
+//! service's without flags), else iceoryx2's `/tmp/iceoryx2`. iceoryx2 keeps
+//! its files for their owner: other users reach the daemon's e-stop through
+//! `estop_socket.rs`;
 //! under systemd give the daemon and the logger the same one (with
 //! `PrivateTmp=yes` each unit has its own /tmp, and they would not meet).
 
@@ -69,10 +73,16 @@ pub struct IpcArgs {
     /// Instance name: the services are `quad/NAME/…` (several daemons, parallel tests).
     #[arg(long, env = "QUAD_INSTANCE", default_value = "quadd", global = true)]
     pub instance: String,
-    /// iceoryx2's root directory (default /tmp/iceoryx2); the daemon and its clients must agree.
+    /// iceoryx2's root directory; the daemon and its clients must agree. Default: the
+    /// package's /run/quad/iceoryx2 where it exists (the robot), else iceoryx2's /tmp/iceoryx2.
     #[arg(long, env = "QUAD_IPC_ROOT", global = true)]
     pub ipc_root: Option<PathBuf>,
 }
+
+/// iceoryx2's own default root.
+pub const DEFAULT_IPC_ROOT: &str = "/tmp/iceoryx2";
+/// The package's root (the units' `RuntimeDirectory=quad`): found without flags where it exists.
+pub const PACKAGE_IPC_ROOT: &str = "/run/quad/iceoryx2";
 
 pub type CycleService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, CycleFrame, ()>;
 type BytesService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
@@ -85,9 +95,19 @@ impl IpcArgs {
         if ok { Ok(()) } else { Err(format!("--instance `{}`: use 1–64 letters, digits, `-` or `_`", self.instance)) }
     }
 
+    /// The root this process uses: the one named, else the package's where it exists.
+    pub fn root(&self) -> Option<PathBuf> {
+        self.ipc_root.clone().or_else(|| std::path::Path::new(PACKAGE_IPC_ROOT).is_dir().then(|| PathBuf::from(PACKAGE_IPC_ROOT)))
+    }
+
+    /// The operators' e-stop socket of this instance (estop_socket.rs).
+    pub fn estop_socket(&self) -> PathBuf {
+        crate::estop_socket::path(self.root().as_deref(), &self.instance)
+    }
+
     fn config(&self) -> Result<Config, String> {
         let mut c = Config::default();
-        if let Some(root) = &self.ipc_root {
+        if let Some(root) = &self.root() {
             let s = root.to_str().filter(|s| s.starts_with('/')).ok_or_else(|| format!("--ipc-root {}: must be an absolute UTF-8 path", root.display()))?;
             let p = Path::new(s.as_bytes()).map_err(|e| format!("--ipc-root {s}: {e:?}"))?;
             c.global.set_root_path(&p);
@@ -619,7 +639,26 @@ fn stream_velocity(args: &IpcArgs, node: &Node<ipc::Service>, v: [f64; 3], gait:
 }
 
 /// `quadd ctl …`: one request, the daemon's answer printed; exit status 1 when refused.
+/// An e-stop that cannot reach the daemon over iceoryx2 (another user's daemon:
+/// its files are its own) goes over the operators' e-stop socket.
 pub fn run_ctl(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result<(String, bool), String> {
+    let r = ctl_over_iceoryx2(args, cmd, json_out);
+    match (cmd, r) {
+        (CtlCommand::Estop, Err(e)) => match crate::estop_socket::send_estop(&args.estop_socket()) {
+            Ok(answer) => {
+                let ok = answer.starts_with("accepted");
+                Ok((if json_out { json!({"accepted": ok, "answer": answer}).to_string() } else { answer }, ok))
+            }
+            Err(e2) => Err(format!("{e}; and the e-stop socket: {e2}")),
+        },
+        (_, Err(e)) if e.contains("InsufficientPermissions") || e.contains("ermission") || e.contains("cannot create a node") => Err(format!(
+            "{e}: the daemon's IPC belongs to its own user — run `sudo -u quad quadd ctl …` (the package lets the `quad-operators` group); `quadd ctl estop` works from any operator's login"
+        )),
+        (_, r) => r,
+    }
+}
+
+fn ctl_over_iceoryx2(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result<(String, bool), String> {
     let node = args.node("quadd-ctl")?;
     if let CtlCommand::Drive { vx, vy, wz, seconds, rate, gait } = cmd {
         let v = [*vx, *vy, *wz];

@@ -20,6 +20,7 @@ use clap::{Parser, Subcommand};
 mod bus_cmd;
 mod doctor;
 mod ending;
+mod estop_socket;
 #[cfg(feature = "sim")]
 mod fuzz;
 mod gamepad;

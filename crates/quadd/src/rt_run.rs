@@ -356,6 +356,15 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
             None
         }
     };
+    // the e-stop every operator reaches, whoever they are logged in as (estop_socket.rs)
+    let mut estop_socket = match crate::estop_socket::EstopSocket::bind(opts.ipc.estop_socket()) {
+        Ok(s) => Some(s),
+        Err(e) if hardware => return Err(format!("no e-stop socket for the operators: {e}; nothing was moved")),
+        Err(e) => {
+            eprintln!("warning: no operators' e-stop socket: {e}");
+            None
+        }
+    };
     let logger_done = Arc::new(AtomicBool::new(false));
     let logger = match (&opts.log, &frames) {
         (Some(path), Some(q)) => Some(crate::telemetry::Logger::spawn(path.clone(), meta.clone(), opts.log_options, crate::telemetry::Feed::Queue(q.clone(), logger_done.clone()))?),
@@ -550,6 +559,10 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
                     _ => {}
                 }
             });
+        }
+        if estop_socket.as_mut().is_some_and(|s| s.poll()) {
+            let _ = send(&mut op, Request::Estop, false);
+            say(opts.quiet, t, "operator (e-stop socket): estop");
         }
         // after the pad's poll: a press this pass already owns the stream
         let pad_driving = pad.as_ref().is_some_and(|p| p.pad.driving());
