@@ -424,6 +424,12 @@ pub struct Safety {
     /// `tracking_error_s` is stuck or overloaded (rad, s).
     pub max_tracking_error_rad: f64,
     pub tracking_error_s: f64,
+    /// Below this (filtered, per cell) the robot stops and sits while it can, before
+    /// `min_cell_v`'s fault; stand and walk are refused until it is 0.05 V/cell above.
+    pub sit_cell_v: f64,
+    /// A servo hotter than this (its board, °C) stops and sits the robot before the
+    /// firmware's own over-temperature fault (38, at 75 °C); refused until 5 °C cooler.
+    pub sit_temperature_c: f64,
 }
 
 /// Joint-space poses, per leg `[shoulder, upper, lower]`, in turns (rad / 2π), URDF convention.
@@ -625,6 +631,11 @@ impl RobotConfig {
         within("stand.attitude_kd_nm_s_per_rad", st.attitude_kd_nm_s_per_rad, 0.0, 100.0, "N·m·s/rad")?;
         within("safety.max_tilt_rad", sf.max_tilt_rad, 0.05, 1.5, "rad")?;
         within("safety.min_cell_v", sf.min_cell_v, 2.5, 4.2, "V")?;
+        within("safety.sit_cell_v", sf.sit_cell_v, 2.5, 4.2, "V")?;
+        within("safety.sit_temperature_c", sf.sit_temperature_c, 30.0, 74.0, "°C")?;
+        if sf.sit_cell_v <= sf.min_cell_v {
+            return Err(invalid("safety.sit_cell_v", format!("{} V must be above safety.min_cell_v ({} V): the sit comes before the fault", sf.sit_cell_v, sf.min_cell_v)));
+        }
         within("homing.timeout_s", h.timeout_s, 0.1, 120.0, "s")?;
         let [lo, hi] = st.height_range_m;
         if !(lo.is_finite() && hi.is_finite() && 0.05 < lo && lo < hi && hi < 0.5) {

@@ -94,6 +94,25 @@ const TERRAIN_FOLLOW_S: f64 = 0.3;
 const HEADING_HOLD_PER_S: f64 = 0.5;
 const HEADING_HOLD_MAX_RAD_S: f64 = 0.1;
 
+/// Why the robot is kept sitting (see `protect_rule`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Protect {
+    Battery {
+        volts: f64,
+        limit: f64,
+    },
+    /// Servo index, its temperature, the limit.
+    Hot {
+        servo: u8,
+        celsius: f64,
+        limit: f64,
+    },
+}
+
+/// Recovery above `sit_cell_v`, V per cell, and below `sit_temperature_c`, °C.
+const PROTECT_CELL_V_HYSTERESIS: f64 = 0.05;
+const PROTECT_TEMPERATURE_HYSTERESIS_C: f64 = 5.0;
+
 /// What one servo is told, before the limit stage.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Cmd {
@@ -249,6 +268,9 @@ pub struct Controller {
     /// Servos seen in fault since the last `clear`: kept stopped.
     faulted: [bool; SERVOS],
     commanded_cycles: [u32; SERVOS],
+    /// Sitting down to protect the robot (a low battery, a hot servo) while it
+    /// still can, and refusing to stand or walk until it has recovered.
+    protect: Option<Protect>,
     /// Each servo's home state as it last reported it (none: not read).
     home_states: [Option<HomeState>; SERVOS],
     /// Anything but a query sent since start.
@@ -373,6 +395,7 @@ impl Controller {
             tracking_since: [None; SERVOS],
             commanded_cycles: [0; SERVOS],
             home_states: [None; SERVOS],
+            protect: None,
             has_commanded: false,
             seen_active: [false; SERVOS],
             supply_low_cycles: [0; SERVOS],
@@ -472,6 +495,8 @@ impl Controller {
         if !matches!(self.state, State::Fault | State::Estop) {
             if let Some(cause) = self.check_safety(input) {
                 self.enter_fault(cause, t);
+            } else {
+                self.protect_rule(input, t);
             }
         } else if self.homed && self.reference_lost(input) {
             // faulted or e-stopped, the servos are still watched: one power-cycled
@@ -542,6 +567,53 @@ impl Controller {
             touchdowns_late: self.touchdowns_late,
             ground_not_found: self.ground_not_found,
             bus_errors: self.bus_errors,
+            protect: self.protect,
+        }
+    }
+
+    /// Before the faults' thresholds: a battery running low or a servo running hot
+    /// stops and sits the robot while it can still do so, and keeps it down
+    /// (stand and walk refused, `protect_refusal`) until it has recovered, with
+    /// hysteresis so it does not stand and sit in turn.
+    fn protect_rule(&mut self, input: &CycleInput, t: Nanos) {
+        let sf = &self.p.safety;
+        let cells = sf.battery_cells as f64;
+        let v = self.est.battery_v;
+        let hottest =
+            input.servos.iter().enumerate().filter_map(|(i, s)| s.state.filter(|_| s.fresh).map(|st| (i, st.temperature_c))).filter(|(_, c)| c.is_finite()).max_by(|a, b| a.1.total_cmp(&b.1));
+        let was = self.protect;
+        self.protect = match self.protect {
+            None if v.is_finite() && v < sf.sit_cell_v * cells => Some(Protect::Battery { volts: v, limit: sf.sit_cell_v * cells }),
+            None if hottest.is_some_and(|(_, c)| c > sf.sit_temperature_c) => {
+                let (i, c) = hottest.expect("checked");
+                Some(Protect::Hot { servo: i as u8, celsius: c, limit: sf.sit_temperature_c })
+            }
+            Some(Protect::Battery { .. }) if v.is_finite() && v > (sf.sit_cell_v + PROTECT_CELL_V_HYSTERESIS) * cells => None,
+            Some(Protect::Hot { .. }) if hottest.is_none_or(|(_, c)| c < sf.sit_temperature_c - PROTECT_TEMPERATURE_HYSTERESIS_C) => None,
+            p => p,
+        };
+        if was.is_none() && self.protect.is_some() && matches!(self.state, State::Walking | State::Standing | State::StandingUp) {
+            // (a walk stops first, then sits; standing up goes back down from where it is)
+            let _ = self.handle(&Request::Sit, t);
+        }
+    }
+
+    /// Why a stand or walk is refused while protecting the robot.
+    fn protect_refusal(&self) -> Option<Refusal> {
+        let sf = &self.p.safety;
+        match self.protect? {
+            Protect::Battery { volts, .. } => Some(Refusal::OutOfBounds {
+                what: "battery_v (low: sitting until charged)",
+                value: volts,
+                lower: (sf.sit_cell_v + PROTECT_CELL_V_HYSTERESIS) * sf.battery_cells as f64,
+                upper: f64::INFINITY,
+            }),
+            Protect::Hot { celsius, .. } => Some(Refusal::OutOfBounds {
+                what: "servo_temperature_c (hot: sitting until cool)",
+                value: celsius,
+                lower: f64::NEG_INFINITY,
+                upper: sf.sit_temperature_c - PROTECT_TEMPERATURE_HYSTERESIS_C,
+            }),
         }
     }
 
@@ -697,6 +769,11 @@ impl Controller {
 
     /// The one place that decides what an operator's request does in each state.
     fn handle(&mut self, request: &Request, t: Nanos) -> Result<(), Refusal> {
+        if matches!(request, Request::Stand | Request::Walk { .. })
+            && let Some(r) = self.protect_refusal()
+        {
+            return Err(r);
+        }
         let not_now = |request: &Request, state| Err(Refusal::NotInState { request: request.name(), state });
         match (*request, self.state) {
             (Request::None, _) => Ok(()),

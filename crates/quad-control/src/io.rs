@@ -476,6 +476,8 @@ pub struct CycleRecord {
     /// Probes that went `walk.probe_depth_m` below the footfall and found no ground.
     pub ground_not_found: u64,
     pub bus_errors: u64,
+    /// Sitting to protect the robot (a low battery, a hot servo), and why.
+    pub protect: Option<crate::Protect>,
 }
 
 /// The cycle's output.

@@ -25,7 +25,7 @@ pub mod io;
 pub mod params;
 pub mod testing;
 
-pub use controller::Controller;
+pub use controller::{Controller, Protect};
 pub use io::{
     CommandResult, ConfKey, CycleInput, CycleOutput, CycleRecord, DiagAck, DiagAction, DiagRequest, Estimate, FaultCause, Gait, ImuInput, Nanos, OperatorCommand, PostureRequest, Refusal, Request,
     ServoInput, State, Step,

@@ -29,6 +29,8 @@ pub struct KinematicPlant {
     pub fault: [i8; SERVOS],
     pub torque: [f64; SERVOS],
     pub voltage: f64,
+    /// Each servo's board temperature, °C.
+    pub temperature_c: [f64; SERVOS],
     pub silent: [bool; SERVOS],
     /// Jammed: the joint does not move, whatever the servo is told.
     pub stuck: [bool; SERVOS],
@@ -61,6 +63,7 @@ impl KinematicPlant {
             fault: [0; SERVOS],
             torque: [0.0; SERVOS],
             voltage: 22.2,
+            temperature_c: [30.0; SERVOS],
             silent: [false; SERVOS],
             stuck: [false; SERVOS],
             knee_stop: p.homing.knee_stop_rad,
@@ -87,7 +90,7 @@ impl KinematicPlant {
                     velocity_rad_s: 0.0,
                     torque_nm: self.torque[i],
                     voltage_v: self.voltage,
-                    temperature_c: 30.0,
+                    temperature_c: self.temperature_c[i],
                     fault: self.fault[i],
                     home_state: Some(self.home_state[i]),
                 }),

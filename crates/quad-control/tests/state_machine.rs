@@ -439,6 +439,50 @@ fn item9_a_servo_power_cycled_during_an_estop_is_seen_and_the_next_stand_homes_f
 }
 
 #[test]
+fn a_low_battery_or_a_hot_servo_stops_the_walk_and_sits_before_the_fault_and_keeps_it_down() {
+    let (mut c, mut p) = standing();
+    let cells = c.params().safety.battery_cells as f64;
+    let (sit_v, fault_v) = (c.params().safety.sit_cell_v * cells, c.params().safety.min_cell_v * cells);
+    p.command(Request::Walk { gait: Gait::Trot, velocity: [0.2, 0.0, 0.0] });
+    p.run(&mut c, 1.0);
+    assert_eq!(c.state(), State::Walking);
+    // the battery sags between the sit threshold and the fault's: the walk stops, it sits, no fault
+    p.voltage = 0.5 * (sit_v + fault_v);
+    let out = p.until(&mut c, State::SittingDown, 6.0);
+    assert!(matches!(out.record.protect, Some(quad_control::Protect::Battery { .. })), "{:?}", out.record.protect);
+    let out = p.until(&mut c, State::Idle, 10.0);
+    assert_eq!(out.record.fault, None, "a sit, not a fault");
+    // stand and walk refused until charged above the threshold and its hysteresis
+    p.command(Request::Stand);
+    let r = result(&p.cycle(&mut c));
+    assert!(matches!(r, CommandResult::Refused(Refusal::OutOfBounds { what, .. }) if what.starts_with("battery_v")), "{r:?}");
+    p.voltage = sit_v + 0.01;
+    p.run(&mut c, 3.0);
+    p.command(Request::Stand);
+    assert!(matches!(result(&p.cycle(&mut c)), CommandResult::Refused(_)), "inside the hysteresis: still down");
+    p.voltage = 22.2;
+    p.run(&mut c, 3.0);
+    p.command(Request::Stand);
+    assert_eq!(result(&p.cycle(&mut c)), CommandResult::Accepted);
+    p.until(&mut c, State::Standing, 10.0);
+    // a servo running hot while standing: it sits; cooled 5 °C below the threshold, it may stand again
+    let hot = c.params().safety.sit_temperature_c;
+    p.temperature_c[7] = hot + 1.0;
+    let out = p.until(&mut c, State::SittingDown, 1.0);
+    assert!(matches!(out.record.protect, Some(quad_control::Protect::Hot { servo: 7, .. })), "{:?}", out.record.protect);
+    p.until(&mut c, State::Idle, 10.0);
+    p.temperature_c[7] = hot - 2.0;
+    p.command(Request::Walk { gait: Gait::Trot, velocity: [0.1, 0.0, 0.0] });
+    p.cycle(&mut c);
+    p.command(Request::Stand);
+    assert!(matches!(result(&p.cycle(&mut c)), CommandResult::Refused(Refusal::OutOfBounds { what, .. }) if what.starts_with("servo_temperature")));
+    p.temperature_c[7] = hot - 6.0;
+    p.cycle(&mut c);
+    p.command(Request::Stand);
+    assert_eq!(result(&p.cycle(&mut c)), CommandResult::Accepted);
+}
+
+#[test]
 fn standing_a_low_rollover_coefficient_makes_the_weak_edges_feet_step_out_until_it_is_restored() {
     const LEAN_MPS2: f64 = 6.0;
     let (mut c, mut p) = standing();

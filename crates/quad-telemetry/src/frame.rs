@@ -215,9 +215,11 @@ pub struct RecordOut {
     pub limit_code: [i8; SERVOS],
     /// NUL-padded: a non-finite fault's "what", a refusal's request or quantity.
     pub name: [u8; 24],
-    pub _pad: [u8; 6],
+    /// 0: none, 1: sitting for a low battery, 2: for a hot servo.
+    pub protect: u8,
+    pub _pad: [u8; 5],
 }
-pod!(RecordOut, 8 * (1 + 3 + 2 + 12 + 12 + 12 + 1 + 3 + 3 + 12 + 12 + 12 + 1 + 3 + 3) + 8 * 8 + 8 + 10 + 4 + 12 + 24 + 6);
+pod!(RecordOut, 8 * (1 + 3 + 2 + 12 + 12 + 12 + 1 + 3 + 3 + 12 + 12 + 12 + 1 + 3 + 3) + 8 * 8 + 8 + 10 + 4 + 12 + 24 + 1 + 5);
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -715,6 +717,11 @@ impl RecordOut {
                 FaultCause::Kinematics { leg } => o.fault_code = leg,
             }
         }
+        o.protect = match r.protect {
+            None => 0,
+            Some(quad_control::Protect::Battery { .. }) => 1,
+            Some(quad_control::Protect::Hot { .. }) => 2,
+        };
         match r.command_result {
             None => {}
             Some(CommandResult::Accepted) => o.command_result = 1,
@@ -841,7 +848,8 @@ impl CycleOut {
                 touchdowns_early,
                 touchdowns_late,
                 ground_not_found,
-                bus_errors
+                bus_errors,
+                protect
             );
             None
         };

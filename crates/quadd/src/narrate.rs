@@ -38,8 +38,14 @@ impl Narrator {
             answer = Some(text);
         }
         if rec.state != self.last_state {
-            let why = match (rec.state, rec.fault) {
-                (State::Fault, Some(c)) => format!(" ({c})"),
+            let why = match (rec.state, rec.fault, rec.protect) {
+                (State::Fault, Some(c), _) => format!(" ({c})"),
+                (State::SittingDown | State::Walking, _, Some(quad_control::Protect::Battery { volts, limit })) => {
+                    format!(" (the battery is low, {volts:.2} V below {limit:.2} V: sitting down while it can)")
+                }
+                (State::SittingDown | State::Walking, _, Some(quad_control::Protect::Hot { servo, celsius, limit })) => {
+                    format!(" (servo index {servo} is hot, {celsius:.0} °C above {limit:.0} °C: sitting down while it can)")
+                }
                 _ => String::new(),
             };
             say(self.quiet, t, &format!("{} → {}{why}", self.last_state.name(), rec.state.name()));
