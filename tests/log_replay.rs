@@ -288,7 +288,27 @@ fn item12_crafted_metadata_and_mutated_bytes_never_panic_replay_or_log_info_nor_
     let bytes = std::fs::read(&r.log).unwrap();
     let n = bytes.len();
     let case = d.join("mutated.mcap");
-    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config { cases: 48, failure_persistence: None, ..Default::default() });
+    // targeted: a record claiming 100 MiB more than the file holds, a chunk claiming 32 MiB
+    // uncompressed (each within the old caps of 256 and 64 MiB)
+    let first_chunk = {
+        // walk the records from after the magic to the first chunk (opcode 0x06)
+        let mut at = 8;
+        while bytes[at] != 0x06 {
+            at += 9 + u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        }
+        at
+    };
+    for (name, at, value) in [("long.mcap", first_chunk + 1, (n as u64) + (100 << 20)), ("zip.mcap", first_chunk + 9 + 16, 32u64 << 20)] {
+        let mut b = bytes.clone();
+        b[at..at + 8].copy_from_slice(&value.to_le_bytes());
+        let p = d.join(name);
+        std::fs::write(&p, &b).unwrap();
+        read_and_replay_hold(&p).unwrap();
+    }
+    let mut runner = proptest::test_runner::TestRunner::new_with_rng(
+        proptest::test_runner::Config { cases: 48, failure_persistence: None, ..Default::default() },
+        proptest::test_runner::TestRng::deterministic_rng(proptest::test_runner::RngAlgorithm::ChaCha),
+    );
     use proptest::prelude::*;
     let strategy = (proptest::collection::vec((0..n, any::<u64>(), 1usize..=8), 1..4), prop_oneof![Just(n), 8..n]);
     runner

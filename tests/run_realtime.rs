@@ -337,7 +337,7 @@ fn item1_sigterm_while_walking_stops_the_walk_and_sits_down_before_ending() {
         assert_eq!((v["signalled"].as_bool(), v["final_state"].as_str(), v["ended"].as_str()), (Some(true), Some("idle"), Some("settled")), "{v}");
         assert_eq!(v["fell"], false, "{v}");
         let to: Vec<&str> = v["transitions"].as_array().unwrap().iter().map(|t| t["to"].as_str().unwrap()).collect();
-        assert_eq!(&to[to.len() - 3..], ["walking", "sitting_down", "idle"], "the walk stopped (standing), then sat: {to:?}");
+        assert_eq!(&to[to.len() - 3..], ["walking", "sitting_down", "idle"], "the walk stopped, then sat: {to:?}");
         Ok(())
     });
 }

@@ -323,12 +323,23 @@ fn item3_a_walk_from_a_client_that_dies_expires_and_the_robot_stands() {
     // `--for`: the walk ends with the command
     let (ok2, text2) = ctl(&inst, &["walk", "trot", "0.1", "0", "0", "--for", "1.0"]);
     let stood_again = state_becomes(&inst, "standing", Duration::from_secs(5));
+    // another operator's `stop` while a walk still streams: it stops, and the stream cannot undo it
+    let mut walk2 = quadd(&inst).args(["ctl", "walk", "trot", "0.15", "0", "0"]).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let walking2 = state_becomes(&inst, "walking", Duration::from_secs(3));
+    let (ok3, _) = ctl(&inst, &["stop"]);
+    let stopped_by_other = state_becomes(&inst, "standing", Duration::from_secs(5));
+    std::thread::sleep(Duration::from_millis(1000));
+    let stays = state(&inst);
+    signal(&walk2, libc::SIGKILL);
+    let _ = walk2.wait();
     signal(&dm, libc::SIGTERM);
     assert!(wait_with_timeout(&mut dm, 40).success());
     assert!(walking && still == "walking", "it walked while the client lived: {still}");
     assert!(stood, "the client's death stopped the walk: {}", summary(&sum)["transitions"]);
     assert!(ok2 && text2.contains("the daemon stops walking"), "{text2}");
     assert!(stood_again, "a walk `--for 1.0` ended with the command");
+    assert!(walking2 && ok3 && stopped_by_other, "another operator's stop stopped a streamed walk");
+    assert_eq!(stays, "standing", "the stream, still running, did not walk it again");
     let s = summary(&sum);
     assert!(s["faults"].as_array().unwrap().is_empty(), "{}", s["faults"]);
     assert_eq!(s["final_state"], "idle", "SIGTERM sat it down");

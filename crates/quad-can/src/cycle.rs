@@ -169,7 +169,8 @@ impl<T: Transport> ServoBus<T> {
                 Ok(Some(_)) => report.late += 1,
                 Ok(None) => break,
                 Err(e) => {
-                    if note(&mut report, e)? >= MAX_BUS_ERRORS_PER_CYCLE || report.bus_errors[0] > 0 {
+                    let (n, whole) = note(&mut report, e);
+                    if n >= MAX_BUS_ERRORS_PER_CYCLE || whole {
                         break;
                     }
                 }
@@ -180,7 +181,7 @@ impl<T: Transport> ServoBus<T> {
             encode(s.address, c, &s.units, &self.position_format, &self.query, &mut self.frame);
             sent.clone_from(&self.frame);
             if let Err(e) = self.transport.send(&self.frame) {
-                note(&mut report, e)?;
+                note(&mut report, e);
             }
         }
         self.got.iter_mut().for_each(|g| *g = false);
@@ -191,8 +192,9 @@ impl<T: Transport> ServoBus<T> {
                 Ok(Some(f)) => f,
                 Ok(None) => break,
                 Err(e) => {
-                    // (a failing transport, not one bus: no reply can come this cycle)
-                    if note(&mut report, e)? >= MAX_BUS_ERRORS_PER_CYCLE || report.bus_errors[0] > 0 || self.transport.now() >= deadline {
+                    // (receiving failed for the transport as a whole, not one bus: no reply can come this cycle)
+                    let (n, whole) = note(&mut report, e);
+                    if n >= MAX_BUS_ERRORS_PER_CYCLE || whole || self.transport.now() >= deadline {
                         break;
                     }
                     continue;
@@ -241,16 +243,17 @@ impl<T: Transport> ServoBus<T> {
     }
 }
 
-/// Counts a transport error in the report (returns the cycle's error count so
-/// far): one bus's in its slot, the whole transport's in slot 0. No I/O error
+/// Counts a transport error in the report — one bus's in its slot, the whole
+/// transport's in slot 0 — and returns the cycle's error count so far and
+/// whether this one was the whole transport's. No I/O error
 /// ends the cycle: the servos it cost go unanswered, and the controller's
 /// silent-bus rules (its safe action) decide what follows — on the robot an
 /// I/O error must never end the loop with the servos limp.
-fn note(report: &mut CycleReport, e: TransportError) -> Result<usize, CycleError> {
-    let bus = bus_of_error(&e).unwrap_or(0);
-    let slot = &mut report.bus_errors[(bus as usize).min(8)];
+fn note(report: &mut CycleReport, e: TransportError) -> (usize, bool) {
+    let bus = bus_of_error(&e);
+    let slot = &mut report.bus_errors[(bus.unwrap_or(0) as usize).min(8)];
     *slot = slot.saturating_add(1);
-    Ok(report.bus_errors.iter().map(|&n| n as usize).sum())
+    (report.bus_errors.iter().map(|&n| n as usize).sum(), bus.is_none())
 }
 
 /// A reply whose numbers cannot be a servo's state is malformed, not state.

@@ -80,12 +80,15 @@ impl FdcanusbTransport {
     pub fn open(devices: &[(u8, &str)], checksum: bool) -> Result<Self, TransportError> {
         let mut ports = Vec::new();
         for &(bus, path) in devices {
-            let file = OpenOptions::new()
-                .read(true)
-                .write(true)
-                .custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK)
-                .open(path)
-                .map_err(|e| TransportError::Io { context: format!("opening fdcanusb {path}"), source: e })?;
+            let file = OpenOptions::new().read(true).write(true).custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK).open(path).map_err(|e| {
+                // (another program's TIOCEXCL: the kernel refuses the open itself)
+                let context = if e.raw_os_error() == Some(libc::EBUSY) {
+                    format!("fdcanusb {path} is in use by another program (a running quadd, `servos jog` or `servos provision`): one program at a time commands a bus")
+                } else {
+                    format!("opening fdcanusb {path}")
+                };
+                TransportError::Io { context, source: e }
+            })?;
             // one program at a time on a bus (lock.rs)
             crate::lock::flock_exclusive(&file, &format!("fdcanusb {path}"))?;
             crate::lock::tty_exclusive(&file, true);

@@ -60,13 +60,10 @@ pub struct InterfaceLock {
 pub fn claim_interface(interface: &str) -> Result<InterfaceLock, TransportError> {
     use std::os::unix::fs::OpenOptionsExt;
     let path = interface_lock_path(interface);
-    let file = std::fs::OpenOptions::new()
-        .read(true)
-        .write(true)
-        .create(true)
-        .truncate(false)
-        .mode(0o664)
-        .open(&path)
+    // read-only is enough for flock: a lock file another user (root, a `sudo quadd
+    // servos jog`) created first does not lock this user out
+    let file = std::fs::File::open(&path)
+        .or_else(|_| std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).mode(0o644).open(&path))
         .map_err(|e| TransportError::Io { context: format!("CAN interface {interface}: its lock file {}", path.display()), source: e })?;
     flock_exclusive(&file, &format!("CAN interface {interface} (lock {})", path.display()))?;
     Ok(InterfaceLock { _file: file, path })

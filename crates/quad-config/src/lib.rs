@@ -426,10 +426,20 @@ pub struct Safety {
     pub tracking_error_s: f64,
     /// Below this (filtered, per cell) the robot stops and sits while it can, before
     /// `min_cell_v`'s fault; stand and walk are refused until it is 0.05 V/cell above.
+    /// (A default, so a robot's older configuration file still loads.)
+    #[serde(default = "default_sit_cell_v")]
     pub sit_cell_v: f64,
     /// A servo hotter than this (its board, °C) stops and sits the robot before the
     /// firmware's own over-temperature fault (38, at 75 °C); refused until 5 °C cooler.
+    #[serde(default = "default_sit_temperature_c")]
     pub sit_temperature_c: f64,
+}
+
+fn default_sit_cell_v() -> f64 {
+    3.45
+}
+fn default_sit_temperature_c() -> f64 {
+    65.0
 }
 
 /// Joint-space poses, per leg `[shoulder, upper, lower]`, in turns (rad / 2π), URDF convention.

@@ -97,20 +97,15 @@ const HEADING_HOLD_MAX_RAD_S: f64 = 0.1;
 /// Why the robot is kept sitting (see `protect_rule`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Protect {
-    Battery {
-        volts: f64,
-        limit: f64,
-    },
-    /// Servo index, its temperature, the limit.
-    Hot {
-        servo: u8,
-        celsius: f64,
-        limit: f64,
-    },
+    /// The filtered battery voltage, and the sit threshold.
+    Battery { volts: f64, limit_v: f64 },
+    /// The hottest servo, its board temperature, and the sit threshold.
+    Hot { servo: ServoId, can_id: u8, celsius: f64, limit_c: f64 },
 }
 
-/// Recovery above `sit_cell_v`, V per cell, and below `sit_temperature_c`, °C.
+/// Recovery: this far above `sit_cell_v` (per cell) ...
 const PROTECT_CELL_V_HYSTERESIS: f64 = 0.05;
+/// ... and this far below `sit_temperature_c`.
 const PROTECT_TEMPERATURE_HYSTERESIS_C: f64 = 5.0;
 
 /// What one servo is told, before the limit stage.
@@ -271,6 +266,8 @@ pub struct Controller {
     /// Sitting down to protect the robot (a low battery, a hot servo) while it
     /// still can, and refusing to stand or walk until it has recovered.
     protect: Option<Protect>,
+    /// Each servo's last reported board temperature, °C (NaN: none yet).
+    temperatures_c: [f64; SERVOS],
     /// Each servo's home state as it last reported it (none: not read).
     home_states: [Option<HomeState>; SERVOS],
     /// Anything but a query sent since start.
@@ -396,6 +393,7 @@ impl Controller {
             commanded_cycles: [0; SERVOS],
             home_states: [None; SERVOS],
             protect: None,
+            temperatures_c: [f64::NAN; SERVOS],
             has_commanded: false,
             seen_active: [false; SERVOS],
             supply_low_cycles: [0; SERVOS],
@@ -579,22 +577,43 @@ impl Controller {
         let sf = &self.p.safety;
         let cells = sf.battery_cells as f64;
         let v = self.est.battery_v;
-        let hottest =
-            input.servos.iter().enumerate().filter_map(|(i, s)| s.state.filter(|_| s.fresh).map(|st| (i, st.temperature_c))).filter(|(_, c)| c.is_finite()).max_by(|a, b| a.1.total_cmp(&b.1));
-        let was = self.protect;
+        // each servo's last known temperature: one missed reply does not cool it
+        for (c, s) in self.temperatures_c.iter_mut().zip(&input.servos) {
+            if let Some(st) = s.state.filter(|_| s.fresh)
+                && st.temperature_c.is_finite()
+            {
+                *c = st.temperature_c;
+            }
+        }
+        let hottest = self.temperatures_c.iter().copied().enumerate().filter(|(_, c)| c.is_finite()).max_by(|a, b| a.1.total_cmp(&b.1));
         self.protect = match self.protect {
-            None if v.is_finite() && v < sf.sit_cell_v * cells => Some(Protect::Battery { volts: v, limit: sf.sit_cell_v * cells }),
+            None if v.is_finite() && v < sf.sit_cell_v * cells => Some(Protect::Battery { volts: v, limit_v: sf.sit_cell_v * cells }),
             None if hottest.is_some_and(|(_, c)| c > sf.sit_temperature_c) => {
                 let (i, c) = hottest.expect("checked");
-                Some(Protect::Hot { servo: i as u8, celsius: c, limit: sf.sit_temperature_c })
+                let e = self.p.map.entries()[i];
+                Some(Protect::Hot { servo: e.servo, can_id: e.can_id, celsius: c, limit_c: sf.sit_temperature_c })
             }
             Some(Protect::Battery { .. }) if v.is_finite() && v > (sf.sit_cell_v + PROTECT_CELL_V_HYSTERESIS) * cells => None,
             Some(Protect::Hot { .. }) if hottest.is_none_or(|(_, c)| c < sf.sit_temperature_c - PROTECT_TEMPERATURE_HYSTERESIS_C) => None,
             p => p,
         };
-        if was.is_none() && self.protect.is_some() && matches!(self.state, State::Walking | State::Standing | State::StandingUp) {
-            // (a walk stops first, then sits; standing up goes back down from where it is)
-            let _ = self.handle(&Request::Sit, t);
+        if self.protect.is_none() {
+            return;
+        }
+        // every cycle, not once: a `stop` during the walk's stop (a deadman let go, a
+        // stream gone stale) must not leave it standing, nor a stand asked for earlier
+        self.stand_after_homing = false;
+        self.stand_after_sit = false;
+        match self.state {
+            // (a walk stops first, then sits)
+            State::Walking if self.after_walk != AfterWalk::Sit => {
+                let _ = self.handle(&Request::Sit, t);
+            }
+            // (standing up goes back down from where it is)
+            State::Standing | State::StandingUp => {
+                let _ = self.handle(&Request::Sit, t);
+            }
+            _ => {}
         }
     }
 
@@ -1364,8 +1383,10 @@ impl Controller {
                     self.phase = Phase::Damping;
                     return self.run_state(input, t, dt, diag);
                 }
-                // hold still where the servos were sent, then damp; what was stopped stays stopped
-                let mut cmds = [Cmd::Stop; SERVOS];
+                // hold still where the servos were sent, then damp; what this controller did
+                // not command keeps its own mode (stopped, or the firmware's timeout damping
+                // a crashed daemon left: a stop would end it, limp)
+                let mut cmds = [Cmd::Query; SERVOS];
                 for (i, c) in cmds.iter_mut().enumerate() {
                     if !self.active_at_stop[i] {
                         continue;
@@ -1376,7 +1397,7 @@ impl Controller {
                 Ok(self.stop_faulted(input, cmds))
             }
             Phase::Damping => {
-                let cmds = std::array::from_fn(|i| if self.active_at_stop[i] { Cmd::Damp } else { Cmd::Stop });
+                let cmds = std::array::from_fn(|i| if self.active_at_stop[i] { Cmd::Damp } else { Cmd::Query });
                 Ok(self.stop_faulted(input, cmds))
             }
         }

@@ -434,8 +434,9 @@ fn item9_a_servo_power_cycled_during_an_estop_is_seen_and_the_next_stand_homes_f
     p.silent[2] = true;
     p.run(&mut c, 0.5);
     p.command(Request::Clear);
-    p.run(&mut c, 0.05);
-    assert_eq!(c.state(), State::Fault, "the silent servo is seen after the clear");
+    p.cycle(&mut c);
+    // (one cycle: with its misses forgotten it would take `missed_replies` more)
+    assert_eq!(c.state(), State::Fault, "the silent servo is seen at once after the clear");
 }
 
 #[test]
@@ -448,6 +449,11 @@ fn a_low_battery_or_a_hot_servo_stops_the_walk_and_sits_before_the_fault_and_kee
     assert_eq!(c.state(), State::Walking);
     // the battery sags between the sit threshold and the fault's: the walk stops, it sits, no fault
     p.voltage = 0.5 * (sit_v + fault_v);
+    // an operator's `stop` during the walk's stop (a deadman let go) does not keep it standing
+    p.run(&mut c, 0.6);
+    assert_eq!(c.state(), State::Walking, "the filter's delay, then the walk's stop");
+    p.command(Request::Stop);
+    p.cycle(&mut c);
     let out = p.until(&mut c, State::SittingDown, 6.0);
     assert!(matches!(out.record.protect, Some(quad_control::Protect::Battery { .. })), "{:?}", out.record.protect);
     let out = p.until(&mut c, State::Idle, 10.0);
@@ -469,7 +475,7 @@ fn a_low_battery_or_a_hot_servo_stops_the_walk_and_sits_before_the_fault_and_kee
     let hot = c.params().safety.sit_temperature_c;
     p.temperature_c[7] = hot + 1.0;
     let out = p.until(&mut c, State::SittingDown, 1.0);
-    assert!(matches!(out.record.protect, Some(quad_control::Protect::Hot { servo: 7, .. })), "{:?}", out.record.protect);
+    assert!(matches!(out.record.protect, Some(quad_control::Protect::Hot { can_id: 32, .. })), "{:?}", out.record.protect);
     p.until(&mut c, State::Idle, 10.0);
     p.temperature_c[7] = hot - 2.0;
     p.command(Request::Walk { gait: Gait::Trot, velocity: [0.1, 0.0, 0.0] });
@@ -713,9 +719,27 @@ fn a_fault_while_idle_leaves_the_stopped_servos_stopped() {
     assert!(matches!(out.record.fault, Some(FaultCause::Battery { .. })));
     for _ in 0..200 {
         let out = p.cycle(&mut c);
-        assert!(out.commands.iter().all(|c| *c == ServoCommand::Stop), "{:?}", out.commands);
+        // (queried only: left in the mode they are in, stopped)
+        assert!(out.commands.iter().all(|c| *c == ServoCommand::Query), "{:?}", out.commands);
     }
+    assert!(p.mode.iter().all(|&m| m == quad_can::Mode::Stopped));
     assert!(!c.homed(), "a brown-out may have reset the servos: home again");
+}
+
+#[test]
+fn after_a_restart_an_estop_leaves_the_servos_in_the_firmware_s_timeout_damping() {
+    // a daemon restarted after a crash: every servo in timeout damping, nothing commanded yet
+    let mut c = controller();
+    let mut p = Plant::new(&c);
+    p.mode = [quad_can::Mode::Timeout; 12];
+    p.run(&mut c, 0.2);
+    p.command(Request::Estop);
+    for _ in 0..400 {
+        let out = p.cycle(&mut c);
+        assert_eq!(out.record.state, State::Estop);
+        assert!(out.commands.iter().all(|c| *c == ServoCommand::Query), "never a stop: {:?}", out.commands);
+    }
+    assert!(p.mode.iter().all(|&m| m == quad_can::Mode::Timeout));
 }
 
 #[test]

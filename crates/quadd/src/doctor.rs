@@ -241,7 +241,9 @@ fn gamepad(cfg: &quad_config::RobotConfig, live: bool) -> Check {
             "gamepad",
             Status::Warn,
             format!("none readable matches {:04x}:{:04x} / `{}` (`quadd gamepad list`)", cfg.gamepad.vendor, cfg.gamepad.product, cfg.gamepad.name),
-            Some("plug the F710's receiver in (switch on its back at X), and be in the `input` group: sudo usermod -aG input $USER"),
+            Some(
+                "plug the F710's receiver in (switch on its back at X), and be in the group that owns it: `quad-gamepad` with the package's udev rule (sudo usermod -aG quad-gamepad $USER), else `input`",
+            ),
         ),
     }
 }

@@ -27,8 +27,9 @@ impl From<&CycleRecord> for Seen {
 /// and the sit-down, s. Below the unit's `TimeoutStopSec` (20 s), so the daemon
 /// ends on its own terms, with its damping frame, before systemd's SIGKILL.
 pub(crate) const SIT_BEFORE_EXIT_S: f64 = 15.0;
-/// A sit the controller refused (a push recovery step, a transition it does
-/// not take now) is asked again this often, s.
+/// A sit the controller did not take (it accepts one in every state that bears
+/// weight today; this guards a future refusal, or a sit lost to a full queue)
+/// is asked again this often, s.
 const ASK_AGAIN_S: f64 = 0.5;
 
 /// What the runner does this pass while ending.

@@ -37,6 +37,8 @@ pub fn path(ipc_root: Option<&Path>, instance: &str) -> PathBuf {
 pub struct EstopSocket {
     socket: UnixDatagram,
     pub path: PathBuf,
+    /// The socket file's (device, inode): removed at the end only if still this one.
+    id: (u64, u64),
     /// Datagrams that were not an e-stop (refused, answered).
     pub refused: u64,
 }
@@ -60,11 +62,16 @@ impl EstopSocket {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
         }
-        // a stale socket of a killed daemon: only a socket is ever removed
+        // a stale socket of a killed daemon is replaced; a live one (another daemon of
+        // this instance answers on it) never: only a socket is ever removed
         if let Ok(md) = std::fs::symlink_metadata(&path) {
             use std::os::unix::fs::FileTypeExt;
             if !md.file_type().is_socket() {
                 return Err(format!("{}: exists and is not a socket; not touching it", path.display()));
+            }
+            let probe = UnixDatagram::unbound().map_err(|e| e.to_string())?;
+            if probe.connect(&path).is_ok() {
+                return Err(format!("{}: another daemon of this instance holds it (its operators' e-stop); not replacing it", path.display()));
             }
             let _ = std::fs::remove_file(&path);
         }
@@ -79,7 +86,8 @@ impl EstopSocket {
             }
         }
         std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o660)).map_err(|e| format!("{}: {e}", path.display()))?;
-        Ok(EstopSocket { socket, path, refused: 0 })
+        let id = file_id(&path).unwrap_or((0, 0));
+        Ok(EstopSocket { socket, path, id, refused: 0 })
     }
 
     /// Every datagram waiting: true if one asked for an e-stop (each answered).
@@ -102,8 +110,16 @@ impl EstopSocket {
 
 impl Drop for EstopSocket {
     fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.path);
+        // (not a successor's socket at the same path)
+        if file_id(&self.path) == Some(self.id) {
+            let _ = std::fs::remove_file(&self.path);
+        }
     }
+}
+
+fn file_id(p: &Path) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::symlink_metadata(p).ok().map(|m| (m.dev(), m.ino()))
 }
 
 /// The client's end: sends `estop` to the socket at `path` and waits for the answer.

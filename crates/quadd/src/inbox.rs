@@ -4,6 +4,9 @@
 //! that a scenario, a gamepad recording or a script gets the same answers in
 //! lockstep as in real time.
 
+// (the admission rule serves the real-time queue in every build; the inbox, the lockstep runner's only)
+#![cfg_attr(not(feature = "sim"), allow(dead_code))]
+
 use std::collections::VecDeque;
 
 use quad_control::{OperatorCommand, Request};

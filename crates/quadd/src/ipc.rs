@@ -239,8 +239,14 @@ pub struct Hub {
     _drive: DriveService,
     drive_sub: Subscriber<ipc::Service, DriveCommand, ()>,
     teleop: Teleop,
-    pending: Vec<(u32, Active, Instant)>,
+    /// Requests waiting for the loop's answer: sequence, the request, whether a walk, since when.
+    pending: Vec<(u32, Active, bool, Instant)>,
     drive_active: bool,
+    /// A stop, sit or e-stop from any source came after the stream's samples:
+    /// they are dropped until the stream has been silent for its timeout (or a
+    /// new walk is asked), so a client still streaming cannot undo it.
+    stream_held: bool,
+    last_held_rx: Option<Instant>,
     /// When the last accepted stream sample arrived (staleness is measured on
     /// the daemon's clock: a sender's stamp only rejects samples already old).
     last_drive_rx: Option<Instant>,
@@ -273,6 +279,8 @@ impl Hub {
             teleop,
             pending: Vec::new(),
             drive_active: false,
+            stream_held: false,
+            last_held_rx: None,
             last_drive_rx: None,
             last_update: Instant::now(),
             received: 0,
@@ -306,17 +314,18 @@ impl Hub {
                             continue;
                         }
                     };
+                    match request {
+                        Request::Stop | Request::Sit | Request::Estop => self.hold_off_stream(),
+                        // a new walk opens the stream again
+                        Request::Walk { .. } => self.stream_held = false,
+                        _ => {}
+                    }
                     if matches!(request, Request::Estop) {
                         // the e-stop is taken by the loop every cycle: answer now
                         let _ = active.send_copy(ModeResponse::new(seq, true, "accepted: e-stop"));
                     } else {
-                        if matches!(request, Request::Walk { .. }) {
-                            // every walk from outside the process is a stream: it expires
-                            // unless its client keeps it fresh (a dropped link stops the robot)
-                            self.drive_active = true;
-                            self.last_drive_rx = Some(Instant::now());
-                        }
-                        self.pending.push((seq, active, Instant::now()));
+                        // (a walk's stream clock starts when the walk is accepted: `on_record`)
+                        self.pending.push((seq, active, matches!(request, Request::Walk { .. }), Instant::now()));
                     }
                 }
                 Err(why) => {
@@ -337,6 +346,15 @@ impl Hub {
             self.drive_active = false;
             latest = None;
         }
+        if self.stream_held {
+            if latest.is_some() {
+                self.drive_ignored += 1;
+                self.last_held_rx = Some(Instant::now());
+                latest = None;
+            } else if self.last_held_rx.is_none_or(|t| t.elapsed().as_secs_f64() >= self.teleop.stream_timeout_s) {
+                self.stream_held = false;
+            }
+        }
         if let Some(d) = latest
             && !stopping
         {
@@ -355,7 +373,7 @@ impl Hub {
             self.drive_active = !stopping && next_seq(Request::Stop, false).is_err();
         }
         // unanswered for too long
-        self.pending.retain(|(seq, active, at)| {
+        self.pending.retain(|(seq, active, _, at)| {
             if at.elapsed() > Duration::from_secs(2) {
                 let _ = active.send_copy(ModeResponse::new(*seq, false, "no answer from the control loop within 2 s"));
                 false
@@ -367,11 +385,13 @@ impl Hub {
 
     /// Answers the requests this record settles.
     pub fn on_record(&mut self, rec: &CycleRecord) {
-        self.pending.retain(|(seq, active, _)| {
+        let mut walk_accepted = false;
+        self.pending.retain(|(seq, active, walk, _)| {
             if rec.command_seq == *seq
                 && let Some(r) = &rec.command_result
             {
                 let _ = active.send_copy(response_for(*seq, r));
+                walk_accepted |= *walk && r.accepted();
                 return false;
             }
             if rec.command_seq > *seq {
@@ -380,11 +400,25 @@ impl Hub {
             }
             true
         });
+        if walk_accepted {
+            // every walk from outside the process is a stream: it expires unless its
+            // client keeps it fresh (a dropped link stops the robot)
+            self.drive_active = true;
+            self.last_drive_rx = Some(Instant::now());
+        }
+    }
+
+    /// A stop, sit or e-stop was sent (from any source): the stream is held off
+    /// until it has been silent for its timeout, or a new walk is asked.
+    pub fn hold_off_stream(&mut self) {
+        self.stream_held = true;
+        self.last_held_rx = Some(Instant::now());
+        self.drive_active = false;
     }
 
     /// Answers what is still pending (the run is ending).
     pub fn close(&mut self) {
-        for (seq, active, _) in self.pending.drain(..) {
+        for (seq, active, _, _) in self.pending.drain(..) {
             let _ = active.send_copy(ModeResponse::new(seq, false, "the daemon is stopping"));
         }
     }
@@ -671,10 +705,11 @@ fn ctl_over_iceoryx2(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result
         let (n, s) = stream_velocity(args, &node, v, gait, *seconds, *rate)?;
         return Ok((format!("streamed {n} velocity samples over {s:.2} s; the stream is now stale: the daemon stops walking"), true));
     }
+    // (at least 10 samples a second: the daemon's stream timeout is 0.3 s)
     if let CtlCommand::Walk { for_s, rate, .. } = cmd
-        && (!for_s.is_none_or(|s| s.is_finite() && s > 0.0) || !(rate.is_finite() && *rate >= 1.0 && *rate <= 1000.0))
+        && (!for_s.is_none_or(|s| s.is_finite() && s > 0.0) || !(rate.is_finite() && *rate >= 10.0 && *rate <= 1000.0))
     {
-        return Err("walk: --for must be a positive number of seconds, --rate in [1, 1000]".into());
+        return Err("walk: --for must be a positive number of seconds, --rate in [10, 1000]".into());
     }
     let mut r = ModeRequest::default();
     match cmd {

@@ -24,7 +24,6 @@ mod estop_socket;
 #[cfg(feature = "sim")]
 mod fuzz;
 mod gamepad;
-#[cfg(feature = "sim")]
 mod inbox;
 mod ipc;
 mod jog;

@@ -40,11 +40,11 @@ impl Narrator {
         if rec.state != self.last_state {
             let why = match (rec.state, rec.fault, rec.protect) {
                 (State::Fault, Some(c), _) => format!(" ({c})"),
-                (State::SittingDown | State::Walking, _, Some(quad_control::Protect::Battery { volts, limit })) => {
-                    format!(" (the battery is low, {volts:.2} V below {limit:.2} V: sitting down while it can)")
+                (State::SittingDown | State::Walking, _, Some(quad_control::Protect::Battery { volts, limit_v })) => {
+                    format!(" (the battery is low, {volts:.2} V below {limit_v:.2} V: sitting down while it can)")
                 }
-                (State::SittingDown | State::Walking, _, Some(quad_control::Protect::Hot { servo, celsius, limit })) => {
-                    format!(" (servo index {servo} is hot, {celsius:.0} °C above {limit:.0} °C: sitting down while it can)")
+                (State::SittingDown | State::Walking, _, Some(quad_control::Protect::Hot { can_id, celsius, limit_c, .. })) => {
+                    format!(" (servo {can_id} is hot, {celsius:.0} °C above {limit_c:.0} °C: sitting down while it can)")
                 }
                 _ => String::new(),
             };

@@ -199,8 +199,9 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         }
     }
     let rate = opts.rate_hz.unwrap_or(cfg.control.loop_rate_hz);
-    if !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0) {
-        return Err(format!("--rate {rate}: must be a loop rate in (0, 10000] Hz"));
+    // (the range replay accepts: quad_telemetry::replay::PERIOD_RANGE_S)
+    if !(rate.is_finite() && (1.0..=10_000.0).contains(&rate)) {
+        return Err(format!("--rate {rate}: must be a loop rate in [1, 10000] Hz"));
     }
     // the rate must be one the buses carry, with the frames the controller really
     // sends, within the share of a period the loop leaves the bus
@@ -462,8 +463,13 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
     // the first cycle's time: a gamepad recording plays from it
     let mut pad_t0: Option<u64> = None;
     // every operator command, whatever its source, goes through here (see ipc.rs: arbitration)
+    // a stop, sit or e-stop from any source holds an IPC stream off (ipc.rs `hold_off_stream`)
+    let stop_sent = std::cell::Cell::new(false);
     // (the main thread is the queue's only producer: the room `admit` sees cannot shrink before the push)
     let send = |op: &mut OperatorCommand, request: Request, stream: bool| -> Result<u32, QueueFull> {
+        if !stream && matches!(request, Request::Stop | Request::Sit | Request::Estop) {
+            stop_sent.set(true);
+        }
         let next = OperatorCommand { seq: op.seq.saturating_add(1), request };
         if matches!(request, Request::Estop) {
             mb.estop_seq.store(next.seq, Ordering::Release);
@@ -567,6 +573,9 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         // after the pad's poll: a press this pass already owns the stream
         let pad_driving = pad.as_ref().is_some_and(|p| p.pad.driving());
         if let Some(hub) = hub.as_mut() {
+            if stop_sent.take() {
+                hub.hold_off_stream();
+            }
             // while ending (sitting down) only an e-stop is taken
             hub.poll(ending.is_some(), pad_driving, |request, stream| {
                 let r = send(&mut op, request, stream);
