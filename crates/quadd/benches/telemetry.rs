@@ -57,6 +57,7 @@ fn cycle(ctrl: &mut quad_control::Controller, k: u64) -> (CycleInput, CycleOutpu
                 voltage_v: 24.0 + 0.01 * x,
                 temperature_c: 35.0,
                 fault: 0,
+                home_state: Some(quad_can::HomeState::Output),
             }),
         };
     }

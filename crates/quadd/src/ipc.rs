@@ -707,7 +707,7 @@ fn ctl_over_iceoryx2(args: &IpcArgs, cmd: &CtlCommand, json_out: bool) -> Result
     }
     // (at least 10 samples a second: the daemon's stream timeout is 0.3 s)
     if let CtlCommand::Walk { for_s, rate, .. } = cmd
-        && (!for_s.is_none_or(|s| s.is_finite() && s > 0.0) || !(rate.is_finite() && *rate >= 10.0 && *rate <= 1000.0))
+        && !(for_s.is_none_or(|s| s.is_finite() && s > 0.0) && rate.is_finite() && (10.0..=1000.0).contains(rate))
     {
         return Err("walk: --for must be a positive number of seconds, --rate in [10, 1000]".into());
     }
