@@ -218,12 +218,12 @@ fn in_real_time_a_gamepad_estop_wins_over_an_ipc_stream_and_its_deadman_takes_th
     let released = cmds.iter().find(|c| c.1 == request::STOP && c.3 > pressed).expect("the gamepad's stop").3;
     assert!((pressed - 6.0).abs() < 0.1 && (released - 8.0).abs() < 0.1, "{cmds_text}");
     assert!(walks(pressed, released, 0.2) == 0 && walks(0.0, 12.5, 0.5) == 1, "{cmds_text}");
-    // released: IPC's stream again
-    assert!(walks(8.1, 9.9, 0.2) >= 1, "{cmds_text}");
-    // B at 10 s: the e-stop reaches the cycle; IPC's samples keep coming and are refused; it stays e-stopped
+    // released: its stop holds IPC's stream off while that stream goes on (it does
+    // not walk the robot again behind the operator's back), through the e-stop too
+    assert!(walks(8.1, 12.5, 0.2) == 0, "{cmds_text}");
+    // B at 10 s: the e-stop reaches the cycle; it stays e-stopped
     let e = cmds.iter().find(|c| c.1 == request::ESTOP).expect("the gamepad's e-stop reached the cycle");
     assert!((e.3 - 10.0).abs() < 0.1, "{e:?} {cmds_text}");
-    assert!(walks(10.05, 12.5, 0.2) >= 1, "{cmds_text}");
     let i = f.iter().position(|fr| fr.input.command.seq == e.0).unwrap();
     assert!(f[i..].iter().all(|fr| state_of(fr.output.record.state).unwrap().name() == "estop"));
     assert_eq!(v["final_state"], "estop");

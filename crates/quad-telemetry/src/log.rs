@@ -183,6 +183,9 @@ pub struct WriteStats {
     /// Cycles missing between consecutive frames (a subscriber that fell behind).
     pub missed: u64,
     pub bytes: u64,
+    /// fdatasyncs done, and the longest one, s (what a power cut can lose is what came after the last).
+    pub syncs: u64,
+    pub slowest_sync_s: f64,
 }
 
 pub struct LogWriter {
@@ -191,9 +194,6 @@ pub struct LogWriter {
     /// The target's path for errors before a file is open.
     base: PathBuf,
     last_sync: Instant,
-    /// Durable syncs done, and the longest one, s.
-    pub syncs: u64,
-    pub slowest_sync_s: f64,
     meta: LogMeta,
     opts: LogOptions,
     last_flush: Instant,
@@ -238,8 +238,6 @@ impl LogWriter {
             to_file: mirror.is_none(),
             target,
             last_sync: Instant::now(),
-            syncs: 0,
-            slowest_sync_s: 0.0,
             base,
             meta,
             opts,
@@ -458,8 +456,8 @@ impl LogWriter {
         self.last_sync = Instant::now();
         if let Some(o) = &self.open {
             o.sync.sync_data().map_err(|source| LogError::Io { file: o.path.clone(), source })?;
-            self.syncs += 1;
-            self.slowest_sync_s = self.slowest_sync_s.max(self.last_sync.elapsed().as_secs_f64());
+            self.stats.syncs += 1;
+            self.stats.slowest_sync_s = self.stats.slowest_sync_s.max(self.last_sync.elapsed().as_secs_f64());
         }
         Ok(())
     }
@@ -474,8 +472,10 @@ impl LogWriter {
             o.w.finish().map_err(|source| LogError::Mcap { file: o.path.clone(), source })?;
             let mut inner = o.w.into_inner();
             inner.flush().map_err(|source| LogError::Io { file: o.path.clone(), source })?;
+            let t0 = Instant::now();
             o.sync.sync_data().map_err(|source| LogError::Io { file: o.path.clone(), source })?;
-            self.syncs += 1;
+            self.stats.syncs += 1;
+            self.stats.slowest_sync_s = self.stats.slowest_sync_s.max(t0.elapsed().as_secs_f64());
             self.stats.bytes += o.bytes.load(Ordering::Relaxed);
         }
         Ok(())

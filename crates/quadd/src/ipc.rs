@@ -32,7 +32,10 @@
 //!    its buttons are mode changes, its sticks are a stream — but only while
 //!    its deadman (RB) is held, and then it owns the stream: IPC samples are
 //!    dropped (counted) until RB is let go, which sends `stop`; so does the
-//!    gamepad's loss. Every `stop` (a stale stream's too) is a mode change. (An e-stop from either source always wins; a `stop` or
+//!    gamepad's loss. A `stop`, `sit` or e-stop from any source holds an IPC
+//!    stream off (its samples dropped, counted) until it has been silent for
+//!    its timeout or a new walk is asked: a client still streaming never walks
+//!    the robot again behind the operator's back. Every `stop` (a stale stream's too) is a mode change. (An e-stop from either source always wins; a `stop` or
 //!    `sit` from either is taken in order.)
 //!
 //! The lockstep run keeps the same paths in `inbox.rs`.
@@ -581,7 +584,15 @@ pub fn run_logger(args: &IpcArgs, out: Option<quad_telemetry::log::LogTarget>, l
         }
     }
     let stats = w.finish().map_err(|e| e.to_string())?;
-    Ok(format!("quadd log: {} cycles in {} file(s), {} missed (the subscriber fell behind), {} bytes; frames received {frames}", stats.cycles, stats.files.len(), stats.missed, stats.bytes))
+    Ok(format!(
+        "quadd log: {} cycles in {} file(s), {} missed (the subscriber fell behind), {} bytes; frames received {frames}; {} fdatasyncs, the slowest {:.1} ms",
+        stats.cycles,
+        stats.files.len(),
+        stats.missed,
+        stats.bytes,
+        stats.syncs,
+        1e3 * stats.slowest_sync_s
+    ))
 }
 
 #[derive(Subcommand, Debug)]

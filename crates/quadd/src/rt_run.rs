@@ -655,7 +655,7 @@ pub fn run(opts: RtOptions) -> Result<String, String> {
         "ipc": { "instance": opts.ipc.instance, "published": published, "publish_failures": publish_failures, "requests": hub.as_ref().map_or(0, |h| h.received), "drive_ignored": hub.as_ref().map_or(0, |h| h.drive_ignored), "available": hub.is_some() },
         "gamepad": pad.as_ref().map(crate::gamepad::RunPad::to_json),
         "log": log_stats.as_ref().map(|r| match r {
-            Ok(s) => json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes }),
+            Ok(s) => json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes, "fdatasyncs": s.syncs, "slowest_fdatasync_s": s.slowest_sync_s }),
             Err(e) => json!({ "error": e }),
         }),
         "segments": segments,

@@ -597,7 +597,7 @@ pub(crate) fn play(
         "bus_errors": rec.bus_errors,
         "loop": { "cycles": cycles, "overruns": overruns, "rate_hz": cfg.control.loop_rate_hz, "lockstep": opts.lockstep },
         "gamepad": pad.as_ref().map(crate::gamepad::RunPad::to_json),
-        "log": log_stats.as_ref().map(|s| json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes })),
+        "log": log_stats.as_ref().map(|s| json!({ "files": s.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(), "cycles": s.cycles, "missed": s.missed, "bytes": s.bytes, "fdatasyncs": s.syncs, "slowest_fdatasync_s": s.slowest_sync_s })),
         "segments": segments.iter().map(Segment::to_json).collect::<Vec<_>>(),
     });
     let mut end = String::new();
