@@ -190,7 +190,9 @@ fn commands_reach_the_cycle_validated_clamped_acknowledged_and_logged() {
     let first = f.iter().position(|fr| fr.input.command.seq == estop_seq).expect("the e-stop reached the cycle");
     let during: Vec<&CycleFrame> = f[first + 1..].iter().filter(|fr| fr.input.command.seq < clear_seq).collect();
     assert!(!during.is_empty() && during.iter().all(|fr| state_of(fr.output.record.state).unwrap().name() == "estop"), "latched while the stream ran");
-    assert!(cmds.iter().any(|c| c.0 > estop_seq && c.1 == request::WALK), "the stream went on after the e-stop (and was refused): {kinds:?}");
+    // the stream went on after the e-stop, held off at the daemon: none of its samples reached the cycle
+    assert!(!cmds.iter().any(|c| c.0 > estop_seq && c.1 == request::WALK), "{kinds:?}");
+    assert!(s["ipc"]["drive_ignored"].as_u64().unwrap() > 0, "its samples were counted as dropped: {}", s["ipc"]);
 }
 
 #[test]

@@ -255,7 +255,7 @@ pub struct Hub {
     last_drive_rx: Option<Instant>,
     last_update: Instant,
     pub received: u64,
-    /// Stream samples dropped because the gamepad's deadman held the stream.
+    /// Stream samples dropped: the gamepad's deadman held the stream, or a stop held it off.
     pub drive_ignored: u64,
 }
 
