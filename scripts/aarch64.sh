@@ -111,7 +111,7 @@ dpkg-deb -e "$deb" "$x/control"
 dpkg-deb -c "$deb" | awk '{print $6}' > "$x/contents"
 glibc=$(aarch64-linux-gnu-objdump -T "$x/root/usr/bin/quadd" | grep -o 'GLIBC_[0-9.]*' | sed 's/GLIBC_//' | sort -uV | tail -1)
 python3 - "$x" "$(dpkg-deb -f "$deb" Architecture)" "$(dpkg-deb -f "$deb" Depends)" "$glibc" << 'PY'
-import re, sys
+import os, re, sys
 x, arch, depends, glibc = sys.argv[1:5]
 fail = lambda m: sys.exit(f"aarch64: the .deb: {m}")
 arch == "arm64" or fail(f"architecture {arch}")
@@ -119,10 +119,12 @@ m = re.search(r"libc6 \(>= ([0-9.]+)\)", depends) or fail(f"no libc6 in Depends:
 v = lambda s: tuple(int(p) for p in s.split("."))
 v(m.group(1)) >= v(glibc) or fail(f"Depends says libc6 >= {m.group(1)}, the binary needs GLIBC_{glibc}")
 contents = set(open(f"{x}/contents").read().split())
-for f in ["./usr/bin/quadd", "./etc/quad/quad_v2.toml", "./etc/quad/quad_v2.urdf", "./usr/lib/systemd/system/quadd.service", "./usr/lib/systemd/system/quadd-logger.service", "./lib/udev/rules.d/99-quad.rules"]:
+for f in ["./usr/bin/quadd", "./etc/quad/quad_v2.toml", "./etc/quad/quad_v2.urdf", "./etc/sudoers.d/quad", "./usr/lib/systemd/system/quadd.service", "./usr/lib/systemd/system/quadd-logger.service", "./lib/udev/rules.d/99-quad.rules"]:
     f in contents or fail(f"{f} missing")
 conffiles = open(f"{x}/control/conffiles").read().split()
-conffiles == ["/etc/quad/quad_v2.toml", "/etc/quad/quad_v2.urdf"] or fail(f"conffiles {conffiles}")
+# (the operators' sudoers rule too: an administrator's edit of it survives an upgrade)
+conffiles == ["/etc/quad/quad_v2.toml", "/etc/quad/quad_v2.urdf", "/etc/sudoers.d/quad"] or fail(f"conffiles {conffiles}")
+oct(os.stat(f"{x}/root/etc/sudoers.d/quad").st_mode & 0o777) == "0o440" or fail("/etc/sudoers.d/quad must be mode 0440 (sudo ignores it otherwise)")
 post = open(f"{x}/control/postinst").read()
 for s in ["useradd --system", "udevadm control --reload-rules", "deb-systemd-helper enable quadd.service", "deb-systemd-helper enable quadd-logger.service"]:
     s in post or fail(f"the postinst lacks `{s}`")
@@ -138,7 +140,7 @@ for script in ["preinst", "postrm"]:
         "deb-systemd-invoke" not in open(f"{x}/control/{script}").read() or fail(f"the {script} starts, stops or restarts a unit")
     except FileNotFoundError:
         pass
-print(f"aarch64: the .deb checks out (arm64, libc6 >= {m.group(1)} for GLIBC_{glibc}, {len(contents)} entries, 2 conffiles, units enabled and not started, the udev rule applied)")
+print(f"aarch64: the .deb checks out (arm64, libc6 >= {m.group(1)} for GLIBC_{glibc}, {len(contents)} entries, 3 conffiles, units enabled and not started, the udev rule applied)")
 PY
 aarch64-linux-gnu-readelf -S "$x/root/usr/bin/quadd" | grep -q '\.symtab' && { echo "aarch64: the packaged quadd is not stripped" >&2; exit 1; }
 # the packaged binary runs and reads the packaged configuration and URDF
